@@ -1,0 +1,49 @@
+# CVSD-Reg registration recipe: the one place its defaults are written.
+# Values follow the paper's "Inference" section and hyperparameter table (Table A1):
+# M_inf = 2048 FPS superpoints, top-K_inf = 512 correspondences by s = ReLU(C) * w,
+# 3-point RANSAC with N_r = 20,000 hypotheses at delta_r = 1.5 m, then LGR with
+# N_lgr = 50 iterations at delta_lgr = 0.6 m, no post-hoc ICP.
+# Override per call: load_config(path, **{"ransac.num_hypotheses": 5000}) or
+# `cvsd-register --config FILE` with a YAML holding only the keys to change.
+
+backend: fpfh          # descriptor backend: fpfh (classical, Open3D) | cvsd (learned PTv3 student)
+device: auto           # auto | cpu | cuda | cuda:N
+seed: 0                # seeds RANSAC sampling: the same inputs give the same result
+min_points: 100        # fewer finite points than this in a cloud is an error
+
+matching:
+  num_superpoints: 2048   # M_inf, farthest point sampling per cloud
+  top_k: 512              # K_inf, correspondences kept by score s = ReLU(C) * w
+  mutual: true            # mutual nearest neighbours in descriptor space
+
+ransac:
+  num_hypotheses: 20000   # N_r, 3-point hypotheses scored in one vectorised pass
+  inlier_threshold: 1.5   # delta_r [m]
+  chunk_size: 4096        # hypotheses scored per batch (bounds memory, not results)
+
+lgr:
+  iterations: 50          # N_lgr
+  inlier_threshold: 0.6   # delta_lgr [m]
+  # GeoTransformer's LGR refines on dense point pairs found inside matched superpoint patches,
+  # not on the superpoints themselves: each top-K pair contributes the mutual feature matches
+  # among its patch_size nearest dense points. 0 refines on the superpoint pairs only.
+  patch_size: 16
+
+confidence:
+  # confidence = sigmoid((n_inliers - inlier_midpoint) / inlier_scale) where n_inliers counts the
+  # correspondences within delta_lgr after LGR. Chance alignments of wrong hypotheses gather only
+  # a handful of such inliers; constants calibrated on the bench/registration.py cases.
+  inlier_midpoint: 12.0
+  inlier_scale: 3.0
+
+fpfh:
+  voxel_size: 0.3         # [m] downsampling before normals / FPFH
+  normal_radius: 1.0      # [m]
+  normal_max_nn: 30
+  feature_radius: 2.5     # [m]
+  feature_max_nn: 100
+  max_range: 0.0          # [m] drop points farther than this from the sensor; 0 keeps all
+
+cvsd:
+  checkpoint: ""          # directory (or .safetensors) written by cvsd-model; required by the cvsd backend
+  voxel_size: 0.1         # [m] student voxelisation (paper Table A1)

@@ -1,0 +1,224 @@
+"""Typed configuration of the registration pipeline.
+
+The defaults live once, in ``config/cvsd_reg.yaml`` (the paper's inference recipe); these
+dataclasses give them types and names. ``load_config`` reads the defaults, merges a user file
+and per-call overrides on top, and checks every key and type so that a typo fails loudly
+instead of being ignored.
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+DEFAULTS_FILE = Path(__file__).resolve().parent / "defaults" / "cvsd_reg.yaml"
+
+
+class ConfigError(ValueError):
+    """A configuration key or value is invalid."""
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    num_superpoints: int
+    top_k: int
+    mutual: bool
+
+
+@dataclass(frozen=True)
+class RansacConfig:
+    num_hypotheses: int
+    inlier_threshold: float
+    chunk_size: int
+
+
+@dataclass(frozen=True)
+class LgrConfig:
+    iterations: int
+    inlier_threshold: float
+    patch_size: int
+
+
+@dataclass(frozen=True)
+class ConfidenceConfig:
+    inlier_midpoint: float
+    inlier_scale: float
+
+
+@dataclass(frozen=True)
+class FpfhConfig:
+    voxel_size: float
+    normal_radius: float
+    normal_max_nn: int
+    feature_radius: float
+    feature_max_nn: int
+    max_range: float
+
+
+@dataclass(frozen=True)
+class CvsdConfig:
+    checkpoint: str
+    voxel_size: float
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    backend: str
+    device: str
+    seed: int
+    min_points: int
+    matching: MatchingConfig
+    ransac: RansacConfig
+    lgr: LgrConfig
+    confidence: ConfidenceConfig
+    fpfh: FpfhConfig
+    cvsd: CvsdConfig
+
+    def replace(self, **overrides: Any) -> "RegistrationConfig":
+        """A copy with dotted-key or nested overrides applied (and validated)."""
+        merged = _deep_merge(to_dict(self), _expand_dotted(overrides))
+        return from_dict(RegistrationConfig, merged)
+
+    def validate(self) -> None:
+        checks = [
+            (self.min_points >= 3, "min_points must be >= 3"),
+            (self.matching.num_superpoints >= 3, "matching.num_superpoints must be >= 3"),
+            (self.matching.top_k >= 3, "matching.top_k must be >= 3"),
+            (self.ransac.num_hypotheses >= 1, "ransac.num_hypotheses must be >= 1"),
+            (self.ransac.inlier_threshold > 0, "ransac.inlier_threshold must be > 0"),
+            (self.ransac.chunk_size >= 1, "ransac.chunk_size must be >= 1"),
+            (self.lgr.iterations >= 0, "lgr.iterations must be >= 0"),
+            (self.lgr.inlier_threshold > 0, "lgr.inlier_threshold must be > 0"),
+            (self.lgr.patch_size >= 0, "lgr.patch_size must be >= 0 (0 refines on superpoints)"),
+            (self.confidence.inlier_scale > 0, "confidence.inlier_scale must be > 0"),
+            (self.fpfh.voxel_size > 0, "fpfh.voxel_size must be > 0"),
+            (self.fpfh.normal_radius > 0 and self.fpfh.feature_radius > 0, "fpfh radii must be > 0"),
+            (self.fpfh.max_range >= 0, "fpfh.max_range must be >= 0 (0 disables)"),
+            (self.cvsd.voxel_size > 0, "cvsd.voxel_size must be > 0"),
+            (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
+             f"device must be auto, cpu or cuda[:N], got {self.device!r}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+
+
+def load_config(path: str | Path | None = None, **overrides: Any) -> RegistrationConfig:
+    """Defaults from config/cvsd_reg.yaml, then the YAML at `path`, then `overrides`.
+
+    Overrides take dotted keys (``**{"ransac.num_hypotheses": 5000}``), plain top-level keys
+    (``backend="fpfh"``) or nested dicts (``lgr={"iterations": 20}``).
+    """
+    data = _read_yaml(DEFAULTS_FILE)
+    if path is not None:
+        data = _deep_merge(data, _read_yaml(Path(path)))
+    data = _deep_merge(data, _expand_dotted(overrides))
+    return from_dict(RegistrationConfig, data)
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def flatten(config: Any, prefix: str = "") -> dict[str, Any]:
+    """{'ransac.num_hypotheses': 20000, ...}: the dotted view used by ROS parameters."""
+    out: dict[str, Any] = {}
+    for key, value in (to_dict(config) if dataclasses.is_dataclass(config) else config).items():
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def from_dict(cls: type, data: Mapping[str, Any], where: str = "") -> Any:
+    """Build dataclass `cls` from `data`, rejecting unknown, missing and mistyped keys."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where or 'config'}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown config key(s): {', '.join(where + k for k in unknown)}")
+    missing = sorted(names - set(data))
+    if missing:
+        raise ConfigError(f"missing config key(s): {', '.join(where + k for k in missing)}")
+    values = {}
+    for name in names:
+        values[name] = _coerce(hints[name], data[name], f"{where}{name}")
+    obj = cls(**values)
+    if cls is RegistrationConfig:
+        obj.validate()
+    return obj
+
+
+def _coerce(tp: Any, value: Any, key: str) -> Any:
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, key + ".")
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        for option in typing.get_args(tp):
+            if option is type(None) and value is None:
+                return None
+        options = [o for o in typing.get_args(tp) if o is not type(None)]
+        return _coerce(options[0], value, key)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected true/false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc.__class__.__name__})") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def _expand_dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        if isinstance(value, Mapping) and isinstance(node.get(parts[-1]), dict):
+            node[parts[-1]] = _deep_merge(node[parts[-1]], value)
+        else:
+            node[parts[-1]] = value
+    return out
+
+
+def _deep_merge(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out

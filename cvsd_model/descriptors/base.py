@@ -1,0 +1,97 @@
+"""The descriptor-backend interface: points (N x 4) -> Descriptors.
+
+A backend turns one cloud into superpoints with L2-normalised features. Everything after
+that (matching, RANSAC, LGR, confidence) is shared by all backends, so a backend only has
+to answer two questions: what are the superpoints and their features, and how much should
+a candidate correspondence be trusted (the paper's confidence head w_k; 1 for backends
+without one).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, ClassVar
+
+import torch
+
+
+@dataclass
+class Descriptors:
+    """Superpoints of one cloud and their descriptors.
+
+    points:   (M, 3) float32 superpoint coordinates in the cloud's own frame.
+    features: (M, D) float32, each row L2-normalised (cosine similarity = dot product).
+    num_input_points: points in the cloud before any sampling (after NaN removal).
+    extras: backend-specific tensors aligned with the rows (e.g. the projected features
+            W_c g that the cvsd confidence head consumes).
+    """
+
+    points: torch.Tensor
+    features: torch.Tensor
+    num_input_points: int
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def to(self, device: torch.device | str) -> "Descriptors":
+        return Descriptors(
+            self.points.to(device),
+            self.features.to(device),
+            self.num_input_points,
+            {k: v.to(device) for k, v in self.extras.items()},
+        )
+
+
+class DescriptorBackend:
+    """Base class of descriptor backends; subclasses register themselves by `name`."""
+
+    name: ClassVar[str] = ""
+
+    def describe(self, points: torch.Tensor) -> Descriptors:
+        """points: (N, 4) float32 x, y, z, intensity (finite). Returns superpoint descriptors."""
+        raise NotImplementedError
+
+    def correspondence_weights(
+        self, source: Descriptors, target: Descriptors, src_idx: torch.Tensor, tgt_idx: torch.Tensor
+    ) -> torch.Tensor:
+        """w_k in [0, 1] for candidate pairs (src_idx[k], tgt_idx[k]); no confidence head: ones."""
+        return torch.ones(src_idx.shape[0], dtype=source.features.dtype, device=source.features.device)
+
+
+_BACKENDS: dict[str, Callable[..., DescriptorBackend]] = {}
+
+
+def register_backend(name: str):
+    """Class decorator: make a backend constructible by name (`make_backend`)."""
+
+    def wrap(cls):
+        cls.name = name
+        _BACKENDS[name] = cls
+        return cls
+
+    return wrap
+
+
+def available_backends() -> list[str]:
+    _import_builtin_backends()
+    return sorted(_BACKENDS)
+
+
+def make_backend(name: str, config: Any) -> DescriptorBackend:
+    """Build the backend `name` from the full RegistrationConfig (each takes what it needs)."""
+    _import_builtin_backends()
+    if name not in _BACKENDS:
+        raise ValueError(f"unknown descriptor backend {name!r}; available: {', '.join(sorted(_BACKENDS))}")
+    return _BACKENDS[name](config)
+
+
+def _import_builtin_backends() -> None:
+    # Imported lazily so that `cvsd_model.descriptors` does not pull in Open3D / the network
+    # until a backend is actually used.
+    from cvsd_model.descriptors import fpfh  # noqa: F401
+
+    try:
+        from cvsd_model.descriptors import cvsd  # noqa: F401
+    except ImportError as exc:  # the learned backend lands with the PTv3 backbone
+        if "cvsd_model.descriptors.cvsd" not in str(exc) and "cvsd" not in getattr(exc, "name", ""):
+            raise

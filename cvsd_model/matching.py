@@ -1,0 +1,85 @@
+"""Descriptor matching: cosine similarity, mutual nearest neighbours, top-K by score.
+
+The paper's score of a candidate pair k is s_k = ReLU(C_{i_k j_k}) * w_k with C the cosine
+similarity of the superpoint descriptors and w_k the confidence-head weight (1 without one).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from cvsd_model.sampling import knn
+
+
+@dataclass
+class Correspondences:
+    source_index: torch.Tensor  # (K,) rows of the source superpoints
+    target_index: torch.Tensor  # (K,) rows of the target superpoints
+    similarity: torch.Tensor    # (K,) cosine similarity C
+    score: torch.Tensor         # (K,) s = ReLU(C) * w
+
+    def __len__(self) -> int:
+        return int(self.source_index.shape[0])
+
+
+def cosine_similarity(source_features: torch.Tensor, target_features: torch.Tensor) -> torch.Tensor:
+    """(M, D), (N, D) -> (M, N) cosine similarity (rows normalised here, so any scale works)."""
+    a = torch.nn.functional.normalize(source_features, dim=-1)
+    b = torch.nn.functional.normalize(target_features, dim=-1)
+    return a @ b.transpose(-1, -2)
+
+
+def mutual_nearest_neighbours(similarity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairs (i, j) where j is i's best match and i is j's best match. Returns index tensors."""
+    best_target = similarity.argmax(dim=1)  # (M,)
+    best_source = similarity.argmax(dim=0)  # (N,)
+    source_index = torch.arange(similarity.shape[0], device=similarity.device)
+    mutual = best_source[best_target] == source_index
+    return source_index[mutual], best_target[mutual]
+
+
+def nearest_neighbours(similarity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each source row with its best target column (no mutual check)."""
+    return torch.arange(similarity.shape[0], device=similarity.device), similarity.argmax(dim=1)
+
+
+def select_top_k(
+    source_index: torch.Tensor, target_index: torch.Tensor, similarity: torch.Tensor,
+    weights: torch.Tensor, k: int,
+) -> Correspondences:
+    """Keep the k candidate pairs with the largest s = ReLU(C) * w (all of them if fewer)."""
+    score = torch.relu(similarity) * weights
+    k = min(int(k), int(score.shape[0]))
+    order = torch.topk(score, k, largest=True, sorted=True).indices
+    return Correspondences(source_index[order], target_index[order], similarity[order], score[order])
+
+
+def expand_to_patches(
+    source_points: torch.Tensor, source_features: torch.Tensor,
+    target_points: torch.Tensor, target_features: torch.Tensor,
+    source_centres: torch.Tensor, target_centres: torch.Tensor, centre_scores: torch.Tensor,
+    patch_size: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Dense correspondences inside matched superpoint patches (GeoTransformer's fine stage).
+
+    Each matched superpoint pair (c_s, c_t) owns the `patch_size` dense points nearest to c_s in
+    the source and to c_t in the target. Inside each patch pair, points are matched by mutual
+    nearest neighbour in descriptor space and scored ReLU(C) * s_centre. The superpoints of the
+    two clouds are sampled independently, so a superpoint pair is only as precise as the
+    superpoint spacing; the dense pairs are as precise as the dense points.
+    Returns (source_xyz (P, 3), target_xyz (P, 3), scores (P,)).
+    """
+    _, src_nn = knn(source_centres, source_points, patch_size)  # (K, k)
+    _, tgt_nn = knn(target_centres, target_points, patch_size)
+    fs = torch.nn.functional.normalize(source_features[src_nn], dim=-1)  # (K, k, D)
+    ft = torch.nn.functional.normalize(target_features[tgt_nn], dim=-1)
+    sim = fs @ ft.transpose(-1, -2)  # (K, k, k)
+    best_t = sim.argmax(dim=2)  # (K, k)
+    best_s = sim.argmax(dim=1)  # (K, k)
+    rows = torch.arange(src_nn.shape[1], device=sim.device)[None].expand_as(best_t)
+    mutual = torch.gather(best_s, 1, best_t) == rows
+    patch, row = torch.nonzero(mutual, as_tuple=True)
+    col = best_t[patch, row]
+    scores = torch.relu(sim[patch, row, col]) * centre_scores[patch]
+    return source_points[src_nn[patch, row]], target_points[tgt_nn[patch, col]], scores

@@ -1,0 +1,82 @@
+"""Voxel downsampling, farthest point sampling and KNN in pure torch (CPU or GPU, batched)."""
+from __future__ import annotations
+
+import torch
+
+
+def voxel_downsample(
+    points: torch.Tensor, voxel_size: float, batch_index: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean of the points (all columns) in each occupied voxel.
+
+    points: (N, C) with xyz in the first three columns. batch_index: optional (N,) int cloud id,
+    so several clouds can be downsampled in one call without their voxels merging.
+    Returns (M, C) voxel means and the (N,) inverse index point -> voxel row.
+    """
+    if points.shape[0] == 0:
+        return points.clone(), torch.zeros(0, dtype=torch.long, device=points.device)
+    keys = torch.floor(points[:, :3] / voxel_size).to(torch.int64)
+    if batch_index is not None:
+        keys = torch.cat([batch_index.to(torch.int64)[:, None], keys], dim=1)
+    _, inverse, counts = torch.unique(keys, dim=0, return_inverse=True, return_counts=True)
+    sums = torch.zeros(counts.shape[0], points.shape[1], dtype=points.dtype, device=points.device)
+    sums.index_add_(0, inverse, points)
+    return sums / counts[:, None].to(points.dtype), inverse
+
+
+def farthest_point_sampling(
+    points: torch.Tensor, num_samples: int, lengths: torch.Tensor | None = None, start: int = 0
+) -> torch.Tensor:
+    """Indices of `num_samples` points picked greedily, each farthest from those already picked.
+
+    points: (N, 3) or (B, N, 3). lengths: optional (B,) valid counts for padded batches
+    (padding is never picked while valid points remain). If a cloud has fewer points than
+    `num_samples`, all of its points are returned first and the rest repeat the start index.
+    Deterministic: the first pick is index `start`.
+    """
+    single = points.dim() == 2
+    pts = points[None] if single else points
+    B, N, _ = pts.shape
+    m = int(num_samples)
+    device = pts.device
+    valid = torch.ones(B, N, dtype=torch.bool, device=device)
+    if lengths is not None:
+        valid = torch.arange(N, device=device)[None, :] < lengths.to(device)[:, None]
+    # Squared distance of every point to the chosen set; invalid points pinned at -1 so that
+    # argmax never selects them while a valid point remains.
+    dist = torch.where(valid, torch.full((B, N), float("inf"), device=device, dtype=pts.dtype),
+                       torch.full((B, N), -1.0, device=device, dtype=pts.dtype))
+    chosen = torch.empty(B, m, dtype=torch.long, device=device)
+    current = torch.full((B,), start, dtype=torch.long, device=device)
+    batch = torch.arange(B, device=device)
+    for k in range(m):
+        chosen[:, k] = current
+        d = ((pts - pts[batch, current][:, None, :]) ** 2).sum(-1)
+        dist = torch.where(valid, torch.minimum(dist, d), dist)
+        # Points already chosen have distance 0; when everything is chosen argmax returns one of
+        # them (duplicate), which only happens when N < num_samples.
+        current = torch.argmax(dist, dim=1)
+    return chosen[0] if single else chosen
+
+
+def knn(
+    query: torch.Tensor, reference: torch.Tensor, k: int, chunk_size: int = 4096
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """k nearest reference points of each query point (Euclidean).
+
+    query (M, 3) or (B, M, 3); reference (N, 3) or (B, N, 3). Returns (distances, indices), each
+    (..., M, k), ascending by distance. Chunked over queries to bound memory.
+    """
+    single = query.dim() == 2
+    q = query[None] if single else query
+    r = reference[None] if single else reference
+    k = min(int(k), r.shape[1])
+    dists, idxs = [], []
+    for start in range(0, q.shape[1], chunk_size):
+        d = torch.cdist(q[:, start:start + chunk_size], r)
+        dd, ii = torch.topk(d, k, dim=-1, largest=False, sorted=True)
+        dists.append(dd)
+        idxs.append(ii)
+    dist = torch.cat(dists, dim=1) if dists else q.new_zeros(q.shape[0], 0, k)
+    idx = torch.cat(idxs, dim=1) if idxs else torch.zeros(q.shape[0], 0, k, dtype=torch.long, device=q.device)
+    return (dist[0], idx[0]) if single else (dist, idx)
