@@ -448,7 +448,8 @@ def write_points(path: str | Path, points, *, pcd_data: str = "binary") -> Path:
     Formats by suffix: ``.bin`` (KITTI), ``.npy``, ``.pcd`` (``pcd_data`` = ``binary``,
     ``binary_compressed`` or ``ascii``) and ``.ply`` (binary little endian). N x 3 input is
     written with zero intensity. nuScenes ``.pcd.bin`` is not written: its ring channel would
-    have to be invented.
+    have to be invented. ``binary_compressed`` uses the pure-Python LZF coder (about 1 s per
+    100k points).
     """
     path = Path(path)
     cloud = _as_xyzi(points)

@@ -42,17 +42,21 @@ def farthest_point_sampling(
     valid = torch.ones(B, N, dtype=torch.bool, device=device)
     if lengths is not None:
         valid = torch.arange(N, device=device)[None, :] < lengths.to(device)[:, None]
-    # Squared distance of every point to the chosen set; invalid points pinned at -1 so that
-    # argmax never selects them while a valid point remains.
-    dist = torch.where(valid, torch.full((B, N), float("inf"), device=device, dtype=pts.dtype),
-                       torch.full((B, N), -1.0, device=device, dtype=pts.dtype))
     chosen = torch.empty(B, m, dtype=torch.long, device=device)
     current = torch.full((B,), start, dtype=torch.long, device=device)
     batch = torch.arange(B, device=device)
+    # Squared distance of every point to the chosen set. Padding starts (and stays) at -inf so
+    # argmax never selects it while a valid point remains. The loop is latency-bound (one small
+    # kernel after another), so it reuses its buffers.
+    dist = torch.where(valid, float("inf"), float("-inf")).to(pts.dtype)
+    diff = torch.empty_like(pts)
+    d = torch.empty(B, N, dtype=pts.dtype, device=device)
     for k in range(m):
         chosen[:, k] = current
-        d = ((pts - pts[batch, current][:, None, :]) ** 2).sum(-1)
-        dist = torch.where(valid, torch.minimum(dist, d), dist)
+        torch.sub(pts, pts[batch, current][:, None, :], out=diff)
+        diff.square_()
+        torch.sum(diff, dim=-1, out=d)
+        torch.minimum(dist, d, out=dist)
         # Points already chosen have distance 0; when everything is chosen argmax returns one of
         # them (duplicate), which only happens when N < num_samples.
         current = torch.argmax(dist, dim=1)

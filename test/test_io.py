@@ -11,7 +11,10 @@ import pytest
 from cvsd_model.io import (CloudReadError, TransformReadError, load_kitti_pairs, load_reference_pairs,
                            lzf_compress, lzf_decompress, read_points, read_transform, write_points)
 
-o3d = pytest.importorskip("open3d")
+
+def _open3d():
+    """Open3D is only the independent referee here; io itself does not need it."""
+    return pytest.importorskip("open3d")
 
 NUSCENES_BIN = "nuscenes_sample/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
 
@@ -28,7 +31,7 @@ def _assert_cloud(points, max_range_m=400.0):
 
 def _open3d_xyz_intensity(path, intensity_attribute="intensity"):
     """Open3D's tensor reader keeps extra attributes; its legacy reader is xyz only."""
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    cloud = _open3d().t.io.read_point_cloud(str(path))
     xyz = cloud.point.positions.numpy()
     intensity = cloud.point[intensity_attribute].numpy().reshape(-1)
     return xyz, intensity
@@ -240,7 +243,7 @@ def test_hand_made_binary_compressed_pcd(tmp_path):
     path.write_bytes(header + struct.pack("<II", len(stream), 32) + stream)
     np.testing.assert_array_equal(read_points(path), [[1, 2, 3, 0], [1, 2, 3, 0]])
     # and Open3D decodes the same hand-made stream to the same points
-    np.testing.assert_array_equal(np.asarray(o3d.io.read_point_cloud(str(path)).points),
+    np.testing.assert_array_equal(np.asarray(_open3d().io.read_point_cloud(str(path)).points),
                                   [[1, 2, 3], [1, 2, 3]])
 
 
@@ -316,14 +319,18 @@ def _bad_files(tmp_path):
         "cloud.xyz": lambda: write("cloud.xyz", "1 2 3\n"),
         "garbage.pcd": lambda: write("garbage.pcd", b"\x00\x01 not a pcd at all"),
         "zero_points.pcd": lambda: write("zero_points.pcd", header.format(n=0, kind="binary")),
-        "truncated.pcd": lambda: write("truncated.pcd", header.format(n=10, kind="binary").encode() + bytes(20)),
+        "truncated.pcd": lambda: write("truncated.pcd",
+                                       header.format(n=10, kind="binary").encode() + bytes(20)),
         "short_ascii.pcd": lambda: write("short_ascii.pcd", header.format(n=2, kind="ascii") + "1 2 3\n"),
-        "no_xyz.pcd": lambda: write("no_xyz.pcd", "FIELDS a b\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n"),
-        "bad_type.pcd": lambda: write("bad_type.pcd", "FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n"),
+        "no_xyz.pcd": lambda: write("no_xyz.pcd",
+                                    "FIELDS a b\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n"),
+        "bad_type.pcd": lambda: write("bad_type.pcd",  # 3-byte floats do not exist
+                                      "FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n"),
         "bad_lzf.pcd": lambda: write("bad_lzf.pcd", header.format(n=1, kind="binary_compressed").encode()
                                      + struct.pack("<II", 3, 12) + b"\x1f\x00\x00"),
         "garbage.ply": lambda: write("garbage.ply", b"plx\nnonsense"),
-        "mesh_only.ply": lambda: write("mesh_only.ply", "ply\nformat ascii 1.0\nelement face 0\nend_header\n"),
+        "mesh_only.ply": lambda: write("mesh_only.ply",
+                                       "ply\nformat ascii 1.0\nelement face 0\nend_header\n"),
         "vector.npy": lambda: (np.save(tmp_path / "vector.npy", np.arange(4.0)), tmp_path / "vector.npy")[1],
         "empty.npy": lambda: (np.save(tmp_path / "empty.npy", np.zeros((0, 4))), tmp_path / "empty.npy")[1],
         "objects.npy": lambda: (np.save(tmp_path / "objects.npy", np.array([[1, "a", None]], dtype=object)),

@@ -8,7 +8,8 @@ import pytest
 pytest.importorskip("open3d")
 
 from cvsd_model.sim import (LABELS, Scene, SolidStateLidar, SpinningLidar, SurfaceMesh, make_map,
-                            make_urban_scene, rectangle_mesh, simulate_scan, sphere_mesh)
+                            make_urban_scene, rectangle_mesh, simulate_scan, sphere_mesh,
+                            voxel_downsample_with_intensity)
 
 # Tests share two cores with other work: one ray-casting thread keeps them polite.
 THREADS = 1
@@ -130,7 +131,8 @@ def test_scan_sits_on_a_map_built_from_other_poses(town):
     lidar = SpinningLidar(beams=64, range_noise_std=sigma)
     T = town.random_sensor_poses(1, seed=21)[0]
     # the map: three drives past the same spot, displaced along and across the street
-    map_poses = [T @ _pose(d_yaw, (dx, dy, 0.0)) for d_yaw, dx, dy in [(4, -3, 0.5), (-6, 3, -0.5), (180, 1, 1)]]
+    map_poses = [T @ _pose(d_yaw, (dx, dy, 0.0))
+                 for d_yaw, dx, dy in [(4, -3, 0.5), (-6, 3, -0.5), (180, 1, 1)]]
     world_map = make_map(town, map_poses, lidar, voxel_size=0.05, seed=100, num_threads=THREADS)
     assert np.median(town.distance_to_surface(world_map, num_threads=THREADS)) < sigma
     scan, info = simulate_scan(town, lidar, T, seed=0, return_info=True, num_threads=THREADS)
@@ -211,3 +213,18 @@ def test_bad_sensor_settings_and_poses_are_rejected(wall_scene):
     squashed = np.diag([1.0, 2.0, 1.0, 1.0])
     with pytest.raises(ValueError, match="orthonormal"):
         simulate_scan(wall_scene, SpinningLidar(beams=16), squashed)
+
+
+def test_voxel_downsample_averages_points_sharing_a_voxel():
+    cloud = np.array([[0.1, 0.1, 0.1, 1.0], [0.2, 0.3, 0.4, 3.0], [1.5, 0.0, 0.0, 5.0]])
+    merged = voxel_downsample_with_intensity(cloud, 1.0)
+    np.testing.assert_allclose(merged, [[0.15, 0.2, 0.25, 2.0], [1.5, 0.0, 0.0, 5.0]], rtol=1e-6)
+
+
+def test_dropout_and_intensity_scale(wall_scene):
+    full = SpinningLidar(beams=16, range_noise_std=0.0)
+    thinned = SpinningLidar(beams=16, range_noise_std=0.0, dropout_probability=0.5, intensity_scale=255.0)
+    a = simulate_scan(wall_scene, full, np.eye(4), num_threads=THREADS)
+    b = simulate_scan(wall_scene, thinned, np.eye(4), num_threads=THREADS)
+    assert abs(len(b) / len(a) - 0.5) < 0.03
+    assert 0.6 * 255.0 * 0.9 < b[:, 3].max() <= 0.6 * 255.0  # head-on return, Ouster-like scale

@@ -15,8 +15,10 @@ sites never grows. It is built here from two pieces, both plain tensor code (CPU
    pairs does 4-8x less work than a dense gather over all offsets. The pairs of offset -o are
    those of +o with input and output swapped, so only half of the offsets are looked up.
 
-`SubmanifoldConv3d.forward` then runs one gather + matmul + index_add per kernel offset (the
-centre offset, present for every voxel, is a plain matmul). A rulebook is built once per
+`SubmanifoldConv3d.forward` then gathers the inputs of all pairs, multiplies each offset's
+pairs by that offset's weight and adds the products into their outputs with one index_add
+(in memory-bounded groups of offsets; the centre offset, present for every voxel, is a plain
+matmul). A rulebook is built once per
 voxel level and kernel size and shared by every convolution on that level (spconv's
 "indice_key").
 
@@ -211,6 +213,9 @@ class SubmanifoldConv3d(nn.Module):
     like `torch.nn.Conv3d` (uniform in +-1/sqrt(fan_in), fan_in = k**3 * C_in), as spconv is.
     """
 
+    #: Bytes of gathered inputs and products handled at once; bounds the extra memory.
+    chunk_bytes = 32 << 20
+
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, bias: bool = True):
         super().__init__()
         self.in_channels = in_channels
@@ -236,13 +241,27 @@ class SubmanifoldConv3d(nn.Module):
                              f"{rulebook.num_voxels} voxels")
         centre = self.weight.shape[0] // 2
         out = features @ self.weight[centre]
-        for o in range(self.weight.shape[0]):
-            start, end = rulebook.splits[o], rulebook.splits[o + 1]
-            if end == start:
+        # Offsets are taken in groups whose gathered inputs and products fit `chunk_bytes`: one
+        # gather and one index_add per group instead of one per offset (fewer, larger kernels;
+        # a small level is a single group).
+        row_bytes = (self.in_channels + self.out_channels) * features.element_size()
+        budget = max(1, self.chunk_bytes // row_bytes)
+        splits = rulebook.splits
+        o = 0
+        volume = self.weight.shape[0]
+        while o < volume:
+            first = o
+            while o < volume and (o == first or splits[o + 1] - splits[first] <= budget):
+                o += 1
+            lo, hi = splits[first], splits[o]
+            if hi == lo:
                 continue
-            contribution = features.index_select(0, rulebook.in_index[start:end]) @ self.weight[o]
+            gathered = features.index_select(0, rulebook.in_index[lo:hi])
+            parts = [gathered[splits[k] - lo:splits[k + 1] - lo] @ self.weight[k]
+                     for k in range(first, o) if splits[k + 1] > splits[k]]
+            contribution = parts[0] if len(parts) == 1 else torch.cat(parts)
             # In place is safe under autograd: no earlier op saved `out` for its backward.
-            out.index_add_(0, rulebook.out_index[start:end], contribution)
+            out.index_add_(0, rulebook.out_index[lo:hi], contribution)
         if self.bias is not None:
             out = out + self.bias
         return out

@@ -277,12 +277,21 @@ class Scene:
 
 def voxel_downsample_with_intensity(cloud: np.ndarray, voxel_size: float) -> np.ndarray:
     """Average all rows (x, y, z, intensity) that share a voxel; returns (M, 4) float32."""
+    if voxel_size <= 0:
+        raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
     cloud = np.asarray(cloud, dtype=np.float64)
+    if len(cloud) == 0:
+        return np.zeros((0, cloud.shape[1] if cloud.ndim == 2 else 4), dtype=np.float32)
     keys = np.floor(cloud[:, :3] / voxel_size).astype(np.int64)
     keys -= keys.min(axis=0)
     span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
+        # one integer per voxel sorts far faster than unique rows
+        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    else:
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
     sums = np.zeros((len(counts), cloud.shape[1]))
     for column in range(cloud.shape[1]):
         sums[:, column] = np.bincount(inverse, weights=cloud[:, column], minlength=len(counts))
@@ -382,9 +391,12 @@ def make_urban_scene(seed: int = 0, size_m: float = 120.0, *, block_pitch_m: flo
                      park_probability: float = 0.15, cars_per_100m: float = 6.0) -> Scene:
     """A seeded procedural town of ``size_m`` x ``size_m`` centred on the origin.
 
-    Streets run along x and y on a jittered grid (pitch ``block_pitch_m``); the centre
-    ``street_width_m - 2 * 2.5`` m of each street is left free (cars park at the curbs) and
-    exposed through :meth:`Scene.random_sensor_poses`. Reflectivities: asphalt 0.08-0.15,
+    Streets run along x and y on a jittered grid (pitch ``block_pitch_m``); cars park at the
+    curbs (about ``cars_per_100m`` per side, none in intersections), and the lanes within
+    ``street_width_m / 2 - 3.5`` m of each centre line stay free for
+    :meth:`Scene.random_sensor_poses`. Blocks too narrow for buildings (< 5 m inside the
+    sidewalks, typically at the scene rim) carry only sidewalk and street furniture.
+    Reflectivities: asphalt 0.08-0.15,
     concrete sidewalks 0.3-0.4, lane paint 0.8, facades 0.2-0.7 per building, car paint
     0.1-0.9, poles 0.5, retro-reflective signs 0.95, bark 0.25, foliage 0.35-0.5.
     """
@@ -503,7 +515,8 @@ def make_urban_scene(seed: int = 0, size_m: float = 120.0, *, block_pitch_m: flo
             t = rng.uniform(0, 8)
             while t < length - 5:
                 # no parking inside (or right next to) a crossing street
-                if (rng.random() < cars_per_100m * 6.0 / 100.0
+                # a slot every ~7.25 m; this probability gives ~cars_per_100m per side
+                if (rng.random() < cars_per_100m * 7.25 / 100.0
                         and not in_intersection(t, t_cross, 4.0)):
                     offset = side * (half_street - 1.3)
                     cx, cy = x0 + ux * t - uy * offset, y0 + uy * t + ux * offset
@@ -515,5 +528,5 @@ def make_urban_scene(seed: int = 0, size_m: float = 120.0, *, block_pitch_m: flo
                                   1.3), (car_l * 0.5, car_w * 0.9, 0.5), yaw), paint, "car")
                 t += rng.uniform(5.5, 9.0)
 
-    return Scene.from_meshes(meshes, street_segments=segments,
-                             lane_half_width_m=half_street - 2.5 - 1.0)
+    # parked cars occupy 0.3 .. 2.3 m from the curb; 1.2 m more keeps the sensor clear of them
+    return Scene.from_meshes(meshes, street_segments=segments, lane_half_width_m=half_street - 3.5)

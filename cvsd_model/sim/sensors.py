@@ -58,10 +58,12 @@ class SpinningLidar:
             object.__setattr__(self, "horizontal_resolution_deg", preset[3] if preset else 0.2)
         top, bottom = self.vertical_fov_deg
         if not -90.0 <= bottom <= top <= 90.0:
-            raise ValueError(f"vertical_fov_deg must be (top, bottom) in [-90, 90], got {self.vertical_fov_deg}")
+            raise ValueError("vertical_fov_deg must be (top, bottom) in [-90, 90], "
+                             f"got {self.vertical_fov_deg}")
         _check_common(self)
         if not 0.0 < self.horizontal_resolution_deg <= 360.0:
-            raise ValueError(f"horizontal_resolution_deg must be in (0, 360], got {self.horizontal_resolution_deg}")
+            raise ValueError("horizontal_resolution_deg must be in (0, 360], "
+                             f"got {self.horizontal_resolution_deg}")
 
     @classmethod
     def vlp16(cls, **kw) -> "SpinningLidar":

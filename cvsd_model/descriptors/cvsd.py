@@ -1,0 +1,108 @@
+"""Learned backend: the camera-free distilled PTv3 student of CVSD-Reg.
+
+describe(points):
+  1. the network voxelises the cloud (0.1 m), normalises intensity, encodes it with PTv3 and
+     projects every voxel to a 128-d L2-normalised descriptor (each input point takes its
+     voxel's descriptor);
+  2. M_inf = config.matching.num_superpoints superpoints are picked by farthest point sampling
+     among the voxel centroids (the mean of each voxel's points). All points of a voxel share
+     one descriptor, so sampling voxels rather than raw points picks the same descriptors up
+     to sub-voxel shifts at half the cost (a 120k-point KITTI scan has ~60k voxels);
+  3. extras["projected"] = W_c g for each superpoint, what the confidence head consumes, and
+     extras["dense_points"/"dense_features"] = all voxel centroids and descriptors, for the
+     patch-wise dense refinement of LGR.
+correspondence_weights: w_k = c_eta([W_c g_q || W_c g_t]); the shared pipeline then scores
+s_k = ReLU(C_k) * w_k and runs the same RANSAC + LGR recipe as every backend.
+
+Configuration (config.cvsd): checkpoint (required), voxel_size (must equal the checkpoint's),
+intensity_rule ("checkpoint" keeps the rule the network was trained with; "auto", "scale",
+"zero" override it, see cvsd_model.backbone.voxelization) and intensity_scale (for "scale").
+The network runs on config.device.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from cvsd_model.backbone.voxelization import INTENSITY_RULES
+from cvsd_model.checkpoint import load_checkpoint
+from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, register_backend
+
+NO_CHECKPOINT_HELP = (
+    "the cvsd backend needs a checkpoint: set cvsd.checkpoint (or `cvsd-register --checkpoint DIR`) "
+    "to a checkpoint directory or .safetensors file. `cvsd-model init DIR` writes an UNTRAINED "
+    "(random-weight) checkpoint for testing the pipeline; trained checkpoints come from Stage-1/2 "
+    "training."
+)
+
+
+def _resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _farthest_point_sampling(points: torch.Tensor, num_samples: int) -> torch.Tensor:
+    from cvsd_model.sampling import farthest_point_sampling
+
+    return farthest_point_sampling(points, num_samples)
+
+
+@register_backend("cvsd")
+class CvsdBackend(DescriptorBackend):
+    def __init__(self, config):
+        cvsd = config.cvsd
+        if not cvsd.checkpoint:
+            raise ValueError(NO_CHECKPOINT_HELP)
+        self.device = _resolve_device(config.device)
+        self.num_superpoints = int(config.matching.num_superpoints)
+        self.network, self.checkpoint = load_checkpoint(cvsd.checkpoint, device=self.device)
+        backbone = self.network.backbone
+        trained_voxel = backbone.config.voxel_size
+        if not math.isclose(cvsd.voxel_size, trained_voxel, rel_tol=1e-9):
+            raise ValueError(
+                f"cvsd.voxel_size is {cvsd.voxel_size} m but the checkpoint {self.checkpoint.path} was built "
+                f"for {trained_voxel} m voxels; set cvsd.voxel_size to {trained_voxel}"
+            )
+        rule = getattr(cvsd, "intensity_rule", "checkpoint")
+        if rule != "checkpoint":
+            if rule not in INTENSITY_RULES:
+                raise ValueError(f"cvsd.intensity_rule must be checkpoint or one of {', '.join(INTENSITY_RULES)}, "
+                                 f"got {rule!r}")
+            # The input rule changes no weight: swap it on the loaded network's config.
+            backbone.config = dataclasses.replace(backbone.config, intensity_rule=rule,
+                                                  intensity_scale=float(getattr(cvsd, "intensity_scale", 255.0)))
+
+    @property
+    def trained(self) -> bool:
+        return self.checkpoint.trained
+
+    def describe(self, points: torch.Tensor) -> Descriptors:
+        with torch.inference_mode():
+            pts = points[:, :4].to(self.device, torch.float32)
+            out = self.network(pts)
+            centroids = out.voxels.centroid
+            descriptors = out.descriptors
+            count = min(self.num_superpoints, centroids.shape[0])
+            index = _farthest_point_sampling(centroids, count)
+            features = descriptors.index_select(0, index)
+            projected = self.network.confidence_head.project(features)
+            return Descriptors(
+                points=centroids.index_select(0, index),
+                features=features,
+                num_input_points=int(points.shape[0]),
+                extras={"projected": projected, "dense_points": centroids, "dense_features": descriptors},
+            )
+
+    def correspondence_weights(self, source: Descriptors, target: Descriptors, src_idx: torch.Tensor,
+                               tgt_idx: torch.Tensor) -> torch.Tensor:
+        if "projected" not in source.extras or "projected" not in target.extras:
+            raise ValueError("confidence weights need Descriptors made by the cvsd backend "
+                             "(extras['projected'] is missing)")
+        with torch.inference_mode():
+            head = self.network.confidence_head
+            src = source.extras["projected"].to(self.device).index_select(0, src_idx.to(self.device))
+            tgt = target.extras["projected"].to(self.device).index_select(0, tgt_idx.to(self.device))
+            return head(src, tgt).to(source.features.device)

@@ -1,0 +1,705 @@
+"""rosbag2 tooling without the ros2 CLI: play a bag, register a bag offline, write a demo bag.
+
+Bags are read and written with ``rosbags`` (mcap and sqlite3 storage, rosbag2 format 9), with
+the ROS 2 Jazzy typestore for (de)serialising messages. Only ``play`` needs rclpy: it
+publishes the recorded CDR bytes unchanged (``Publisher.publish(bytes)``), so no message is
+decoded and re-encoded on the way and any type whose Python package is installed plays.
+
+Command line (console script ``cvsd-bag``)::
+
+    cvsd-bag make-demo demo_bag --frames 10 --beams 32 --storage mcap
+    cvsd-bag play demo_bag --rate 2.0
+    cvsd-bag register demo_bag --query-topic /velodyne_points --map-topic /map_points \\
+        --gt-topic /ground_truth/pose --out results.csv
+
+QoS used by ``play`` (there is no recorded-QoS override file as in ``ros2 bag play``):
+- "latched" topics: reliable, transient_local, keep-last 1. A topic is latched when it was
+  recorded with transient_local durability, or its last name component contains "map"
+  (``/map_points``, ``/map``), or it is named in ``--latched-topics``. A prior map is published
+  once; transient_local lets a node that starts later still receive it.
+- every other topic: reliable, volatile, keep-last 10 (the rclpy default). A reliable
+  publisher matches both reliable and best-effort (sensor-data) subscribers, so this is the
+  most compatible choice; it never drops messages a subscriber could take.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from cvsd_ros.pointcloud2 import PointCloud2Error, cloud_to_array, pack_points, stamp_to_ns
+
+__all__ = [
+    "BagError",
+    "MAP_TOPIC", "QUERY_TOPIC", "GT_TOPIC", "MAP_FRAME", "SENSOR_FRAME",
+    "bag_topics", "read_messages", "read_pointclouds", "read_poses",
+    "DemoBag", "write_demo_bag", "demo_trajectory",
+    "RESULT_COLUMNS", "GT_COLUMNS", "register_bag",
+    "message_class", "play_bag", "is_latched_topic",
+    "main",
+]
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+POSE_TYPES = (POSE_STAMPED, "geometry_msgs/msg/PoseWithCovarianceStamped", "nav_msgs/msg/Odometry")
+
+MAP_TOPIC = "/map_points"
+QUERY_TOPIC = "/velodyne_points"
+GT_TOPIC = "/ground_truth/pose"
+MAP_FRAME = "map"
+SENSOR_FRAME = "velodyne"
+
+STORAGES = ("mcap", "sqlite3")
+
+
+class BagError(ValueError):
+    """A bag that cannot be used as asked: missing, unreadable, lacking a topic or type."""
+
+
+@lru_cache(maxsize=1)
+def typestore():
+    """The ROS 2 Jazzy message definitions of rosbags (built once: it takes ~0.1 s)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def _open_reader(path: str | Path):
+    from rosbags.rosbag2 import Reader, ReaderError
+
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f"bag not found: {path}")
+    reader = Reader(path)
+    try:
+        reader.open()
+    except (ReaderError, OSError, ValueError, KeyError) as error:
+        raise BagError(f"cannot open bag {path}: {error}") from None
+    return reader
+
+
+def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
+    """topic -> (message type, message count) of a rosbag2 directory."""
+    reader = _open_reader(path)
+    try:
+        return {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+    finally:
+        reader.close()
+
+
+def _connections(reader, path, topics: Iterable[str] | None, msgtypes: Sequence[str] | None = None):
+    available = {c.topic: c.msgtype for c in reader.connections}
+    if topics is None:
+        return list(reader.connections)
+    wanted = list(topics)
+    missing = [t for t in wanted if t not in available]
+    if missing:
+        listing = ", ".join(f"{t} ({m})" for t, m in sorted(available.items())) or "none"
+        raise BagError(f"bag {path} has no topic {', '.join(missing)}; topics: {listing}")
+    if msgtypes is not None:
+        for topic in wanted:
+            if available[topic] not in msgtypes:
+                raise BagError(
+                    f"topic {topic} in {path} carries {available[topic]}, expected "
+                    f"{' or '.join(msgtypes)}"
+                )
+    return [c for c in reader.connections if c.topic in wanted]
+
+
+def read_messages(path: str | Path, topics: Iterable[str] | None = None
+                  ) -> Iterator[tuple[str, str, int, bytes]]:
+    """(topic, message type, bag time ns, raw CDR bytes) in bag-time order."""
+    reader = _open_reader(path)
+    try:
+        for connection, timestamp, raw in reader.messages(_connections(reader, path, topics)):
+            yield connection.topic, connection.msgtype, int(timestamp), bytes(raw)
+    finally:
+        reader.close()
+
+
+def _deserialize(raw: bytes, msgtype: str):
+    return typestore().deserialize_cdr(raw, msgtype)
+
+
+def read_pointclouds(path: str | Path, topic: str) -> Iterator[tuple[int, str, np.ndarray]]:
+    """(header stamp ns, frame_id, (N, 4) float32 points) for each PointCloud2 on `topic`.
+
+    Raises PointCloud2Error on a cloud that cannot be converted (see cvsd_ros.pointcloud2).
+    """
+    reader = _open_reader(path)
+    try:
+        connections = _connections(reader, path, [topic], [POINTCLOUD2])
+        for _, _, raw in reader.messages(connections):
+            msg = _deserialize(raw, POINTCLOUD2)
+            yield stamp_to_ns(msg.header.stamp), msg.header.frame_id, cloud_to_array(msg)
+    finally:
+        reader.close()
+
+
+def _pose_to_matrix(pose) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w])
+    if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
+        raise BagError(f"pose has an invalid orientation quaternion {q.tolist()}")
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+    T[:3, 3] = (pose.position.x, pose.position.y, pose.position.z)
+    return T
+
+
+def read_poses(path: str | Path, topic: str) -> Iterator[tuple[int, str, np.ndarray]]:
+    """(header stamp ns, frame_id, 4x4 pose) for each PoseStamped / PoseWithCovarianceStamped /
+    Odometry message on `topic`."""
+    reader = _open_reader(path)
+    try:
+        connections = _connections(reader, path, [topic], POSE_TYPES)
+        for connection, _, raw in reader.messages(connections):
+            msg = _deserialize(raw, connection.msgtype)
+            pose = msg.pose if connection.msgtype == POSE_STAMPED else msg.pose.pose
+            yield stamp_to_ns(msg.header.stamp), msg.header.frame_id, _pose_to_matrix(pose)
+    finally:
+        reader.close()
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def _time_msg(ns: int):
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    return typestore().types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+
+
+def _header(ns: int, frame_id: str):
+    return typestore().types["std_msgs/msg/Header"](stamp=_time_msg(ns), frame_id=frame_id)
+
+
+def _cloud_cdr(points: np.ndarray, frame_id: str, stamp_ns: int) -> bytes:
+    types = typestore().types
+    packed = pack_points(points)
+    msg = types[POINTCLOUD2](
+        header=_header(stamp_ns, frame_id),
+        height=1,
+        width=packed.width,
+        fields=[types["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=d, count=1)
+                for n, o, d in packed.fields],
+        is_bigendian=False,
+        point_step=packed.point_step,
+        row_step=packed.point_step * packed.width,
+        data=np.frombuffer(packed.data, dtype=np.uint8),
+        is_dense=packed.is_dense,
+    )
+    return bytes(typestore().serialize_cdr(msg, POINTCLOUD2))
+
+
+def _pose_cdr(T: np.ndarray, frame_id: str, stamp_ns: int) -> bytes:
+    from scipy.spatial.transform import Rotation
+
+    types = typestore().types
+    qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+    msg = types[POSE_STAMPED](
+        header=_header(stamp_ns, frame_id),
+        pose=types["geometry_msgs/msg/Pose"](
+            position=types["geometry_msgs/msg/Point"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+            orientation=types["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+        ),
+    )
+    return bytes(typestore().serialize_cdr(msg, POSE_STAMPED))
+
+
+def _latched_qos():
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+
+    never = QosTime(sec=0x7FFFFFFF, nsec=0xFFFFFFFF)  # rosbag2's "infinite" duration
+    return Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL, deadline=never, lifespan=never,
+               liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=never,
+               avoid_ros_namespace_conventions=False)
+
+
+@dataclass
+class DemoBag:
+    """What :func:`write_demo_bag` wrote (so callers and tests need not read it back)."""
+
+    path: Path
+    storage: str
+    map_points: np.ndarray                     # (M, 4) float32, map frame
+    query_stamps_ns: list[int]                 # header stamps of queries and ground truth
+    query_points: list[np.ndarray]             # (N_k, 4) float32, sensor frame
+    poses: np.ndarray                          # (K, 4, 4) T_map_sensor
+    topics: dict[str, str] = field(default_factory=dict)  # topic -> message type
+
+
+def demo_trajectory(scene, frames: int, *, speed_mps: float = 1.0, rate_hz: float = 10.0,
+                    lateral_m: float = -1.0) -> np.ndarray:
+    """(frames, 4, 4) sensor poses driving down the middle of the scene's longest street."""
+    segments = np.asarray(scene.street_segments, dtype=np.float64)
+    if len(segments) == 0:
+        raise ValueError("the demo scene has no streets to drive along")
+    x0, y0, x1, y1 = segments[np.argmax(np.hypot(segments[:, 2] - segments[:, 0],
+                                                 segments[:, 3] - segments[:, 1]))]
+    length = math.hypot(x1 - x0, y1 - y0)
+    direction = np.array([x1 - x0, y1 - y0]) / length
+    normal = np.array([-direction[1], direction[0]])
+    heading = math.atan2(direction[1], direction[0])
+    # Start so that the drive is centred on the street's midpoint.
+    travel = speed_mps * (frames - 1) / rate_hz
+    start = np.array([x0, y0]) + direction * (length - travel) / 2 + normal * lateral_m
+    poses = np.tile(np.eye(4), (frames, 1, 1))
+    for k in range(frames):
+        # A gentle weave, so consecutive frames differ in rotation as well as position.
+        yaw = heading + math.radians(3.0) * math.sin(k / 3.0)
+        c, s = math.cos(yaw), math.sin(yaw)
+        poses[k, :2, :2] = [[c, -s], [s, c]]
+        poses[k, :2, 3] = start + direction * speed_mps * k / rate_hz
+        poses[k, 2, 3] = 1.8
+    return poses
+
+
+def write_demo_bag(
+    out: str | Path,
+    *,
+    frames: int = 10,
+    beams: int = 32,
+    seed: int = 0,
+    storage: str = "mcap",
+    map_voxel: float = 0.25,
+    map_radius: float = 40.0,
+    max_range: float = 60.0,
+    rate_hz: float = 10.0,
+    start_ns: int = 1_700_000_000 * 1_000_000_000,
+    progress: bool = True,
+) -> DemoBag:
+    """Simulate a drive through a seeded town and write it as a rosbag2 directory.
+
+    Topics: ``/map_points`` (one PointCloud2 in frame ``map``: scans from an earlier drive 2.5 m
+    to the side, voxel-averaged at `map_voxel` and cropped to `map_radius` around the drive),
+    ``/velodyne_points`` (`frames` scans at `rate_hz` in frame ``velodyne``) and
+    ``/ground_truth/pose`` (PoseStamped of the sensor in ``map``, same stamps as the scans).
+    Bag time equals header stamp. Everything is reproducible from `seed`.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+
+    from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene, simulate_scan
+
+    if storage not in STORAGES:
+        raise BagError(f"storage must be one of {', '.join(STORAGES)}, got {storage!r}")
+    if frames < 1:
+        raise BagError(f"frames must be >= 1, got {frames}")
+    if rate_hz <= 0 or map_voxel <= 0 or map_radius <= 0:
+        raise BagError("rate_hz, map_voxel and map_radius must be > 0")
+    out = Path(out)
+    if out.exists():
+        raise BagError(f"{out} exists already; rosbag2 writers only create new bags")
+
+    scene = make_urban_scene(seed)
+    sensor = SpinningLidar(beams=beams, max_range=max_range)
+    poses = demo_trajectory(scene, frames, rate_hz=rate_hz)
+    # The "earlier drive" the prior map comes from: the other side of the street, a scan
+    # every 4 m covering the query drive and 30 m beyond either end.
+    centre = poses[:, :2, 3].mean(axis=0)
+    direction = poses[-1, :2, 3] - poses[0, :2, 3]
+    direction = direction / np.linalg.norm(direction) if np.linalg.norm(direction) > 0 else \
+        poses[0, :2, 0]
+    normal = np.array([-direction[1], direction[0]])
+    map_poses = []
+    for along in np.arange(-30.0, 30.0 + 1e-9, 4.0):
+        T = poses[0].copy()
+        T[:2, 3] = centre + direction * along + normal * 2.5
+        map_poses.append(T)
+    map_points = make_map(scene, np.array(map_poses), sensor, voxel_size=map_voxel, seed=seed + 1000)
+    map_points = map_points[np.linalg.norm(map_points[:, :2] - centre, axis=1) <= map_radius]
+
+    period_ns = int(round(1e9 / rate_hz))
+    stamps = [start_ns + (k + 1) * period_ns for k in range(frames)]
+    topics = {MAP_TOPIC: POINTCLOUD2, QUERY_TOPIC: POINTCLOUD2, GT_TOPIC: POSE_STAMPED}
+    scans = []
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    try:
+        with Writer(out, version=9, storage_plugin=plugin) as writer:
+            map_conn = writer.add_connection(MAP_TOPIC, POINTCLOUD2, typestore=typestore(),
+                                             offered_qos_profiles=[_latched_qos()])
+            scan_conn = writer.add_connection(QUERY_TOPIC, POINTCLOUD2, typestore=typestore())
+            gt_conn = writer.add_connection(GT_TOPIC, POSE_STAMPED, typestore=typestore())
+            writer.write(map_conn, start_ns, _cloud_cdr(map_points, MAP_FRAME, start_ns))
+            for k in tqdm(range(frames), desc="make-demo", unit="scan", disable=not progress):
+                scan = simulate_scan(scene, sensor, poses[k], seed=seed + k)
+                scans.append(scan)
+                writer.write(scan_conn, stamps[k], _cloud_cdr(scan, SENSOR_FRAME, stamps[k]))
+                writer.write(gt_conn, stamps[k], _pose_cdr(poses[k], MAP_FRAME, stamps[k]))
+    except WriterError as error:
+        raise BagError(f"cannot write bag {out}: {error}") from None
+    return DemoBag(path=out, storage=storage, map_points=map_points, query_stamps_ns=stamps,
+                   query_points=scans, poses=poses, topics=topics)
+
+
+# ----------------------------------------------------------------------------- register
+
+RESULT_COLUMNS = ("stamp", "x", "y", "z", "qx", "qy", "qz", "qw",
+                  "confidence", "num_inliers", "time_s")
+GT_COLUMNS = ("rte_m", "rre_deg")
+
+
+def _format_stamp(ns: int) -> str:
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    return f"{sec}.{nanosec:09d}"
+
+
+def _nearest_pose(gt: dict[int, np.ndarray], gt_stamps: np.ndarray, stamp_ns: int,
+                  tolerance_ns: int) -> np.ndarray | None:
+    if stamp_ns in gt:
+        return gt[stamp_ns]
+    if len(gt_stamps) == 0:
+        return None
+    i = int(np.searchsorted(gt_stamps, stamp_ns))
+    candidates = [j for j in (i - 1, i) if 0 <= j < len(gt_stamps)]
+    j = min(candidates, key=lambda j: abs(int(gt_stamps[j]) - stamp_ns))
+    return gt[int(gt_stamps[j])] if abs(int(gt_stamps[j]) - stamp_ns) <= tolerance_ns else None
+
+
+def _load_map(path, map_topic: str | None, map_file: str | Path | None) -> np.ndarray:
+    if (map_topic is None) == (map_file is None):
+        raise BagError("give exactly one map source: a map topic or a map file")
+    if map_file is not None:
+        from cvsd_model.io import read_points
+
+        return read_points(map_file)  # raises CloudReadError (a ValueError) with the reason
+    clouds = read_pointclouds(path, map_topic)
+    try:
+        _, _, points = next(clouds)
+    except StopIteration:
+        raise BagError(f"map topic {map_topic} in {path} has no messages") from None
+    finally:
+        clouds.close()
+    return points
+
+
+def register_bag(
+    path: str | Path,
+    query_topic: str,
+    *,
+    map_topic: str | None = None,
+    map_file: str | Path | None = None,
+    out_csv: str | Path | None = None,
+    config: Any = None,
+    backend: str | None = None,
+    overrides: dict[str, Any] | None = None,
+    gt_topic: str | None = None,
+    gt_tolerance_s: float = 0.05,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Register every cloud on `query_topic` against the map, globally (no initial guess).
+
+    The map is the first cloud on `map_topic` or the file `map_file`; it is described once.
+    `config` is a RegistrationConfig, a YAML path or None (defaults); `backend` and the dotted
+    `overrides` are applied on top. With `gt_topic` (poses of the sensor in the map frame),
+    each row also holds rte_m / rre_deg against the ground-truth pose nearest in stamp
+    (within `gt_tolerance_s`; empty when none). A query that cannot be registered (unreadable
+    cloud, too few points, no correspondences) still gets a row: empty pose, `status` says why.
+
+    Returns the rows (dicts keyed by the CSV columns); writes them to `out_csv` if given.
+    """
+    from cvsd_model.config import RegistrationConfig, load_config
+    from cvsd_model.geometry import relative_errors
+    from cvsd_model.registration import Registrator
+    from scipy.spatial.transform import Rotation
+
+    topics = bag_topics(path)
+    needed = [query_topic] + ([gt_topic] if gt_topic else []) + ([map_topic] if map_topic else [])
+    missing = [t for t in needed if t not in topics]
+    if missing:
+        listing = ", ".join(f"{t} ({m})" for t, (m, _) in sorted(topics.items())) or "none"
+        raise BagError(f"bag {path} has no topic {', '.join(missing)}; topics: {listing}")
+    if topics[query_topic][0] != POINTCLOUD2:
+        raise BagError(f"query topic {query_topic} carries {topics[query_topic][0]}, expected {POINTCLOUD2}")
+
+    extra = dict(overrides or {})
+    if backend is not None:
+        extra["backend"] = backend
+    if isinstance(config, RegistrationConfig):
+        cfg = config.replace(**extra) if extra else config
+    else:
+        cfg = load_config(config, **extra)
+    registrator = Registrator(cfg)
+
+    map_points = _load_map(path, map_topic, map_file)
+    map_descriptors = registrator.describe(map_points)
+
+    gt: dict[int, np.ndarray] = {}
+    if gt_topic:
+        gt = {stamp: T for stamp, _, T in read_poses(path, gt_topic)}
+    gt_stamps = np.array(sorted(gt), dtype=np.int64)
+    tolerance_ns = int(gt_tolerance_s * 1e9)
+
+    columns = list(RESULT_COLUMNS) + (list(GT_COLUMNS) if gt_topic else []) + ["status"]
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(total=topics[query_topic][1], desc="register", unit="scan", disable=not progress)
+    try:
+        for _, _, _, raw in read_messages(path, [query_topic]):
+            msg = _deserialize(raw, POINTCLOUD2)
+            stamp = stamp_to_ns(msg.header.stamp)
+            row: dict[str, Any] = {c: "" for c in columns}
+            row["stamp"] = _format_stamp(stamp)
+            try:
+                result = registrator.register(cloud_to_array(msg), map_descriptors)
+            except ValueError as error:  # PointCloud2Error and too-few-points/correspondences
+                row["status"] = f"failed: {error}"
+            else:
+                T = result.transform
+                qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+                row.update(x=T[0, 3], y=T[1, 3], z=T[2, 3], qx=qx, qy=qy, qz=qz, qw=qw,
+                           confidence=result.confidence, num_inliers=result.num_inliers,
+                           time_s=result.timings.get("total", float("nan")), status="ok")
+                if gt_topic:
+                    T_gt = _nearest_pose(gt, gt_stamps, stamp, tolerance_ns)
+                    if T_gt is None:
+                        row["status"] = "ok (no ground truth within tolerance)"
+                    else:
+                        rte, rre = relative_errors(T, T_gt)
+                        row.update(rte_m=float(rte), rre_deg=float(rre))
+            rows.append(row)
+            bar.update(1)
+            if gt_topic and row.get("rte_m") != "":
+                bar.set_postfix(rte_m=f"{row['rte_m']:.2f}", rre_deg=f"{row['rre_deg']:.2f}")
+    finally:
+        bar.close()
+
+    if out_csv is not None:
+        out_csv = Path(out_csv)
+        out_csv.parent.mkdir(parents=True, exist_ok=True)
+        with out_csv.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=columns)
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
+    return rows
+
+
+# ----------------------------------------------------------------------------- play
+
+
+def message_class(msgtype: str):
+    """The rclpy message class for 'pkg/msg/Type' (rosidl_runtime_py is not in the wheels)."""
+    parts = msgtype.split("/")
+    if len(parts) != 3 or parts[1] != "msg" or not all(parts):
+        raise BagError(f"not a ROS 2 message type name: {msgtype!r} (expected 'pkg/msg/Type')")
+    package, _, name = parts
+    try:
+        module = importlib.import_module(f"{package}.msg")
+        return getattr(module, name)
+    except (ImportError, AttributeError):
+        raise BagError(
+            f"no Python message class for {msgtype}: install the ROS package {package!r}"
+        ) from None
+
+
+def is_latched_topic(topic: str, offered_qos: Sequence[Any] = (), extra: Iterable[str] = ()) -> bool:
+    """Whether `play` publishes `topic` reliable + transient_local (see module docstring)."""
+    from rosbags.interfaces import QosDurability
+
+    if topic in set(extra):
+        return True
+    if any(getattr(q, "durability", None) == QosDurability.TRANSIENT_LOCAL for q in offered_qos):
+        return True
+    return "map" in topic.rstrip("/").rsplit("/", 1)[-1]
+
+
+def _playback_qos(latched: bool):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    if latched:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def play_bag(
+    path: str | Path,
+    node,
+    *,
+    rate: float = 1.0,
+    topics: Sequence[str] | None = None,
+    loop: bool = False,
+    latched_topics: Iterable[str] = (),
+    delay: float = 0.0,
+    wait_for_subscribers: float = 0.0,
+    stop_event: threading.Event | None = None,
+    progress: bool = True,
+) -> int:
+    """Publish a bag through `node` with the recorded timing divided by `rate`.
+
+    Publishers are created on `node` for each played topic; `delay` seconds pass before the
+    first message (time for DDS discovery), and with `wait_for_subscribers` > 0 playback
+    starts as soon as every publisher has a subscriber, or after that many seconds. `loop`
+    repeats until `stop_event` is set. Returns the number of messages published.
+    """
+    if not rate > 0 or not math.isfinite(rate):
+        raise BagError(f"rate must be a positive number, got {rate}")
+    stop_event = stop_event or threading.Event()
+    reader = _open_reader(path)
+    try:
+        connections = _connections(reader, path, topics)
+        total = sum(c.msgcount for c in connections)
+        if total == 0:
+            raise BagError(f"bag {path} has no messages on {', '.join(c.topic for c in connections) or 'any topic'}")
+        publishers = {}
+        for c in connections:
+            if c.topic in publishers:
+                continue
+            latched = is_latched_topic(c.topic, c.ext.offered_qos_profiles, latched_topics)
+            publishers[c.topic] = node.create_publisher(message_class(c.msgtype), c.topic,
+                                                        _playback_qos(latched))
+        deadline = time.monotonic() + max(wait_for_subscribers, 0.0)
+        while wait_for_subscribers > 0 and time.monotonic() < deadline and not stop_event.is_set():
+            if all(p.get_subscription_count() > 0 for p in publishers.values()):
+                break
+            time.sleep(0.02)
+        if delay > 0:
+            stop_event.wait(delay)
+
+        published = 0
+        bar = tqdm(total=total if not loop else None, desc="play", unit="msg", disable=not progress)
+        try:
+            while not stop_event.is_set():
+                start_wall, first_stamp = time.monotonic(), None
+                for connection, timestamp, raw in reader.messages(connections):
+                    first_stamp = timestamp if first_stamp is None else first_stamp
+                    wait = start_wall + (timestamp - first_stamp) / 1e9 / rate - time.monotonic()
+                    if wait > 0 and stop_event.wait(wait):
+                        break
+                    publishers[connection.topic].publish(bytes(raw))
+                    published += 1
+                    bar.update(1)
+                if not loop:
+                    break
+        finally:
+            bar.close()
+        return published
+    finally:
+        reader.close()
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _parse_override(text: str) -> tuple[str, Any]:
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key.strip(), yaml.safe_load(value)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cvsd-bag", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    play = sub.add_parser("play", help="publish a bag through rclpy with its recorded timing")
+    play.add_argument("bag", help="rosbag2 directory (mcap or sqlite3)")
+    play.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    play.add_argument("--topics", nargs="+", help="play only these topics")
+    play.add_argument("--loop", action="store_true", help="repeat until interrupted")
+    play.add_argument("--latched-topics", nargs="+", default=[],
+                      help="also publish these reliable + transient_local")
+    play.add_argument("--delay", type=float, default=1.0,
+                      help="seconds to wait before the first message, for discovery (default 1)")
+    play.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
+                      help="start as soon as every topic has a subscriber, waiting at most this long")
+
+    reg = sub.add_parser("register", help="register every query cloud of a bag against a map")
+    reg.add_argument("bag")
+    reg.add_argument("--query-topic", required=True)
+    source = reg.add_mutually_exclusive_group(required=True)
+    source.add_argument("--map-topic", help="PointCloud2 topic holding the map (first message)")
+    source.add_argument("--map", dest="map_file", help="map file (.pcd/.ply/.npy/.bin)")
+    reg.add_argument("--out", required=True, help="CSV file to write")
+    reg.add_argument("--config", help="YAML with registration settings to override")
+    reg.add_argument("--backend", help="descriptor backend (fpfh, cvsd)")
+    reg.add_argument("--set", dest="overrides", action="append", default=[], type=_parse_override,
+                     metavar="KEY=VALUE", help="dotted config override, e.g. ransac.num_hypotheses=5000")
+    reg.add_argument("--gt-topic", help="PoseStamped/Odometry topic: sensor pose in the map")
+    reg.add_argument("--gt-tolerance", type=float, default=0.05,
+                     help="max stamp difference to a ground-truth pose, seconds (default 0.05)")
+
+    demo = sub.add_parser("make-demo", help="write a simulated demo bag (map, scans, ground truth)")
+    demo.add_argument("out", help="bag directory to create (must not exist)")
+    demo.add_argument("--frames", type=int, default=10)
+    demo.add_argument("--beams", type=int, default=32)
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--storage", choices=STORAGES, default="mcap")
+    demo.add_argument("--map-voxel", type=float, default=0.25, help="map voxel size, m")
+    return parser
+
+
+def _run_play(args) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init()
+    node = rclpy.create_node("cvsd_bag_player")
+    try:
+        count = play_bag(args.bag, node, rate=args.rate, topics=args.topics, loop=args.loop,
+                         latched_topics=args.latched_topics, delay=args.delay,
+                         wait_for_subscribers=args.wait_for_subscribers)
+        print(f"published {count} messages from {args.bag}")
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _run_register(args) -> int:
+    rows = register_bag(args.bag, args.query_topic, map_topic=args.map_topic, map_file=args.map_file,
+                        out_csv=args.out, config=args.config, backend=args.backend,
+                        overrides=dict(args.overrides), gt_topic=args.gt_topic,
+                        gt_tolerance_s=args.gt_tolerance)
+    ok = [r for r in rows if r["status"].startswith("ok")]
+    summary = f"wrote {len(rows)} rows to {args.out} ({len(ok)} registered)"
+    errors = [(r["rte_m"], r["rre_deg"]) for r in ok if r.get("rte_m", "") != ""]
+    if errors:
+        rte, rre = np.array(errors, dtype=float).T
+        summary += f"; median RTE {np.median(rte):.3f} m, median RRE {np.median(rre):.3f} deg"
+    print(summary)
+    return 0
+
+
+def _run_make_demo(args) -> int:
+    demo = write_demo_bag(args.out, frames=args.frames, beams=args.beams, seed=args.seed,
+                          storage=args.storage, map_voxel=args.map_voxel)
+    print(f"wrote {demo.path} ({demo.storage}): map {len(demo.map_points)} points on {MAP_TOPIC}, "
+          f"{len(demo.query_points)} scans on {QUERY_TOPIC}, ground truth on {GT_TOPIC}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    run = {"play": _run_play, "register": _run_register, "make-demo": _run_make_demo}[args.command]
+    try:
+        return run(args)
+    except ValueError as error:  # BagError, PointCloud2Error, CloudReadError, ConfigError
+        print(f"cvsd-bag {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""Matching, RANSAC and LGR on synthetic correspondences with known ground truth."""
+import numpy as np
+import torch
+
+from cvsd_model.estimation import local_geometric_refinement, ransac_3pt
+from cvsd_model.geometry import make_transform, relative_errors, rotation_about_axis
+from cvsd_model.matching import cosine_similarity, mutual_nearest_neighbours, select_top_k
+
+
+def known_pose():
+    T = np.eye(4)
+    T[:3, :3] = rotation_about_axis([0.2, -0.1, 1.0], np.radians(137.0))
+    T[:3, 3] = [8.0, -3.0, 0.5]
+    return T
+
+
+def correspondences(num, outlier_ratio, noise, seed):
+    rng = np.random.default_rng(seed)
+    T = known_pose()
+    src = rng.uniform(-40, 40, size=(num, 3))
+    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=noise, size=(num, 3))
+    n_out = int(round(outlier_ratio * num))
+    tgt[:n_out] = rng.uniform(-40, 40, size=(n_out, 3))
+    return torch.tensor(src), torch.tensor(tgt), T
+
+
+def test_ransac_recovers_pose_with_80_percent_outliers():
+    src, tgt, T = correspondences(500, 0.8, 0.05, seed=0)
+    result = ransac_3pt(src, tgt, num_hypotheses=20000, inlier_threshold=1.5, seed=0)
+    rte, rre = relative_errors(result.transform.numpy(), T)
+    assert rte < 0.3 and rre < 1.0
+    assert 90 <= result.num_inliers <= 110  # the 100 true pairs (plus a rare chance outlier)
+    assert result.inlier_mask[400:].float().mean() > 0.95  # the true pairs are the last 100
+
+
+def test_ransac_is_seeded():
+    src, tgt, _ = correspondences(200, 0.7, 0.05, seed=1)
+    a = ransac_3pt(src, tgt, num_hypotheses=500, inlier_threshold=1.0, seed=7)
+    b = ransac_3pt(src, tgt, num_hypotheses=500, inlier_threshold=1.0, seed=7, chunk_size=64)
+    assert torch.equal(a.transform, b.transform)
+
+
+def test_lgr_reduces_error_of_a_perturbed_pose():
+    src, tgt, T = correspondences(400, 0.5, 0.05, seed=2)
+    perturbed = T.copy()
+    perturbed[:3, :3] = rotation_about_axis([0, 0, 1], np.radians(0.8)) @ T[:3, :3]
+    perturbed[:3, 3] += [0.25, -0.2, 0.05]
+    before = relative_errors(perturbed, T)
+    refined, mask = local_geometric_refinement(
+        src, tgt, torch.ones(400, dtype=torch.float64), torch.tensor(perturbed), iterations=50, inlier_threshold=0.6
+    )
+    after = relative_errors(refined.numpy(), T)
+    assert after[0] < before[0] / 5 and after[1] < before[1] / 5
+    assert mask[200:].all()  # every true pair (the last 200) ends up an inlier
+
+
+def test_mutual_nearest_neighbours_and_top_k_by_score():
+    feats_a = torch.eye(4)
+    feats_b = torch.tensor([[0.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.6, 0.8], [0.0, 0.0, 0.8, 0.6]])
+    C = cosine_similarity(feats_a, feats_b)
+    src, tgt = mutual_nearest_neighbours(C)
+    # a0<->b1 and a1<->b0 are mutual; a2's best is b3 (0.8) and b3's best is a2 (0.8); a3's best is b2,
+    # whose best is a3 (0.8): all four are mutual.
+    assert sorted(zip(src.tolist(), tgt.tolist())) == [(0, 1), (1, 0), (2, 3), (3, 2)]
+    weights = torch.tensor([0.1, 1.0, 1.0, 0.5])
+    corr = select_top_k(src, tgt, C[src, tgt], weights, k=2)
+    # scores: 0.1, 1.0, 0.8, 0.4 -> top 2 are rows 1 and 2
+    assert corr.source_index.tolist() == [1, 2]
+    torch.testing.assert_close(corr.score, torch.tensor([1.0, 0.8]))
+    # negative similarity never scores above zero (ReLU)
+    corr = select_top_k(torch.tensor([0]), torch.tensor([0]), torch.tensor([-0.7]), torch.tensor([1.0]), k=1)
+    assert corr.score.item() == 0.0

@@ -1,0 +1,405 @@
+"""cvsd_ros.relocalizer: map tiling, priors, covariance, gating and the latest-wins worker.
+
+Scenes come from cvsd_model.sim (ray-cast town, exact ground truth). A query is a crop of the
+map moved into a sensor frame by a known transform T_map_query (plus range-like noise), so the
+expected answer is known independently of the registration code.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from cvsd_model.geometry import weighted_kabsch
+from cvsd_model.registration import Registrator
+from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene
+from cvsd_ros.relocalizer import (
+    MAX_VARIANCE,
+    MapSettings,
+    Prior,
+    QueryJob,
+    Relocalizer,
+    build_map,
+    pose_covariance,
+    split_into_submaps,
+    voxel_downsample,
+)
+
+# A reduced recipe: the pipeline is the paper's, the sizes are cut so a registration takes about
+# a second on two shared cores. The tests check the node logic, not the recipe's accuracy.
+FAST_RECIPE = {
+    "ransac.num_hypotheses": 3000,
+    "matching.num_superpoints": 1024,
+    "matching.top_k": 384,
+    "fpfh.voxel_size": 0.5,
+}
+ONE_SUBMAP = MapSettings(voxel_size=0.3, submap_size=0.0, submap_overlap=0.0, min_submap_points=200)
+
+
+def yaw_transform(x: float, y: float, z: float, yaw: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = math.cos(yaw), math.sin(yaw)
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def make_town_map(seed: int = 3, offset=(0.0, 0.0)) -> np.ndarray:
+    """A 40 m simulated town mapped from six drive poses, shifted by `offset` in XY."""
+    scene = make_urban_scene(seed=seed, size_m=40.0)
+    lidar = SpinningLidar(beams=32, horizontal_resolution_deg=0.5, max_range=40.0)
+    cloud = make_map(scene, scene.random_sensor_poses(6, seed=11), lidar, voxel_size=0.3)
+    cloud[:, 0] += offset[0]
+    cloud[:, 1] += offset[1]
+    return cloud
+
+
+def crop_query(map_points: np.ndarray, T_map_query: np.ndarray, radius: float = 30.0, seed: int = 0) -> np.ndarray:
+    """Map points within `radius` (XY) of the sensor, expressed in the sensor frame, 2 cm noise."""
+    rng = np.random.default_rng(seed)
+    near = map_points[np.linalg.norm(map_points[:, :2] - T_map_query[:2, 3], axis=1) < radius]
+    local = (near[:, :3].astype(np.float64) - T_map_query[:3, 3]) @ T_map_query[:3, :3]
+    local += rng.normal(0.0, 0.02, local.shape)
+    return np.c_[local, near[:, 3]].astype(np.float32)
+
+
+def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    translation = float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))
+    cos = (np.trace(T_est[:3, :3].T @ T_true[:3, :3]) - 1) / 2
+    return translation, math.degrees(math.acos(np.clip(cos, -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def town() -> np.ndarray:
+    return make_town_map()
+
+
+@pytest.fixture(scope="module")
+def registrator() -> Registrator:
+    return Registrator(**FAST_RECIPE)
+
+
+class CountingRegistrator(Registrator):
+    """The real Registrator, counting describe calls and optionally holding `register` until
+    `gate` is set (to make a registration as slow as a test needs)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.describe_calls = 0
+        self.gate = threading.Event()
+        self.gate.set()
+        self.started = threading.Semaphore(0)
+
+    def describe(self, points):
+        self.describe_calls += 1
+        return super().describe(points)
+
+    def register(self, source, target):
+        self.started.release()
+        assert self.gate.wait(30), "test gate never opened"
+        return super().register(source, target)
+
+
+# ----------------------------------------------------------------------------- map handling
+
+
+def test_voxel_downsample_averages_each_occupied_voxel():
+    points = np.array([
+        [0.1, 0.1, 0.1, 1.0], [0.3, 0.5, 0.7, 3.0],   # voxel (0, 0, 0)
+        [1.5, 0.2, 0.2, 5.0],                          # voxel (1, 0, 0)
+        [-0.5, 0.0, 0.0, 7.0],                         # voxel (-1, 0, 0)
+    ], dtype=np.float32)
+    out = voxel_downsample(points, 1.0)
+    rows = sorted(map(tuple, np.round(out, 5)))
+    assert rows == sorted([(0.2, 0.3, 0.4, 2.0), (1.5, 0.2, 0.2, 5.0), (-0.5, 0.0, 0.0, 7.0)])
+    assert voxel_downsample(points, 0.0).shape == points.shape
+
+
+def test_split_covers_the_map_with_overlapping_tiles_of_the_requested_size():
+    rng = np.random.default_rng(0)
+    # The intensity column carries each point's index, to check coverage exactly.
+    points = np.c_[rng.uniform(0, 140, (20000, 1)), rng.uniform(0, 60, (20000, 1)),
+                   rng.uniform(0, 5, (20000, 1)), np.arange(20000)].astype(np.float32)
+    settings = MapSettings(voxel_size=0.0, submap_size=50.0, submap_overlap=20.0, min_submap_points=10)
+    submaps = split_into_submaps(points, settings)
+    # x: extent ~140 -> ceil((140 - 50) / 30) + 1 = 4 tiles; y: extent ~60 -> 2 tiles.
+    assert len(submaps) == 8
+    covered = np.zeros(len(points), bool)
+    for s in submaps:
+        xmin, ymin, xmax, ymax = s.bounds
+        assert xmax - xmin == pytest.approx(50.0) and ymax - ymin == pytest.approx(50.0)
+        world = s.points[:, :3] + s.origin.astype(np.float32)
+        assert np.all((world[:, 0] >= xmin - 1e-3) & (world[:, 0] <= xmax + 1e-3))
+        assert np.all((world[:, 1] >= ymin - 1e-3) & (world[:, 1] <= ymax + 1e-3))
+        # Tiles are stored about their centre (small local coordinates).
+        assert np.allclose(s.origin[:2], [(xmin + xmax) / 2, (ymin + ymax) / 2])
+        covered[s.points[:, 3].astype(np.int64)] = True
+    assert covered.all()
+    # Neighbouring x tiles overlap by at least the requested 20 m.
+    xs = sorted({s.bounds[0] for s in submaps})
+    assert all(b - a <= 30.0 + 1e-6 for a, b in zip(xs, xs[1:]))
+
+
+def test_small_map_is_one_submap_and_sparse_tiles_are_dropped():
+    rng = np.random.default_rng(1)
+    dense = rng.uniform(0, 30, (3000, 4)).astype(np.float32)
+    one = split_into_submaps(dense, MapSettings(0.0, 50.0, 10.0, 10))
+    assert len(one) == 1 and len(one[0].points) == 3000
+    # A far-away straggler makes the map 200 m wide, but its tile is too sparse to keep.
+    sparse = np.vstack([dense, [[199.0, 5.0, 1.0, 0.0]]]).astype(np.float32)
+    tiles = split_into_submaps(sparse, MapSettings(0.0, 50.0, 0.0, 10))
+    assert all(len(t.points) >= 10 for t in tiles)
+    assert not any(t.bounds[2] > 190 for t in tiles)
+
+
+def test_map_settings_reject_invalid_values():
+    with pytest.raises(ValueError, match="submap_overlap"):
+        MapSettings(0.3, 50.0, 50.0, 10)
+    with pytest.raises(ValueError, match="voxel_size"):
+        MapSettings(-1.0, 50.0, 0.0, 10)
+    with pytest.raises(ValueError, match="min_submap_points"):
+        MapSettings(0.3, 50.0, 0.0, 0)
+
+
+def test_prior_selects_nearby_tiles_and_falls_back_to_the_nearest():
+    rng = np.random.default_rng(2)
+    points = np.c_[rng.uniform(0, 200, (20000, 2)), rng.uniform(0, 5, (20000, 2))].astype(np.float32)
+    submaps = split_into_submaps(points, MapSettings(0.0, 50.0, 0.0, 10))
+    from cvsd_ros.relocalizer import SubmapMap
+
+    prepared = SubmapMap("x", len(points), len(points), submaps)
+    assert len(prepared.select(None)) == len(submaps) == 16
+    near = prepared.select(Prior(10.0, 10.0, radius=5.0))
+    assert len(near) == 1 and near[0].bounds[:2] == pytest.approx((0.0, 0.0), abs=0.1)
+    # At a tile corner a 5 m radius reaches all four tiles around it.
+    assert len(prepared.select(Prior(100.0, 100.0, radius=5.0))) == 4
+    # Far off the map: the nearest tile, not nothing.
+    off = prepared.select(Prior(1000.0, 1000.0, radius=5.0))
+    assert len(off) == 1 and off[0].bounds[2:] == pytest.approx((200.0, 200.0), abs=0.1)
+
+
+def test_prior_radius_grows_with_the_hint_covariance():
+    assert Prior.from_pose(1.0, 2.0, None, 20.0).radius == 20.0
+    assert Prior.from_pose(1.0, 2.0, (100.0, 400.0), 20.0).radius == pytest.approx(60.0)  # 3 * 20 m
+    assert Prior.from_pose(1.0, 2.0, (1.0, 1.0), 20.0).radius == 20.0
+
+
+def test_build_map_rejects_maps_without_usable_points(registrator):
+    with pytest.raises(ValueError, match="no finite points"):
+        build_map(np.full((500, 4), np.nan, np.float32), ONE_SUBMAP, registrator)
+    with pytest.raises(ValueError, match="at least 200 points"):
+        build_map(np.random.default_rng(0).uniform(0, 1, (50, 4)).astype(np.float32), ONE_SUBMAP, registrator)
+
+
+# ----------------------------------------------------------------------------- covariance
+
+
+def _rotation_vector(R: np.ndarray) -> np.ndarray:
+    angle = math.acos(np.clip((np.trace(R) - 1) / 2, -1, 1))
+    if angle < 1e-12:
+        return np.zeros(3)
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(angle))
+    return axis * angle
+
+
+def test_covariance_matches_the_spread_of_least_squares_poses():
+    """Monte-Carlo check: fit the pose to many noisy draws of the same inliers with Kabsch; the
+    spread of the fitted poses (translation, rotation about the sensor in map axes) must match
+    the predicted covariance."""
+    rng = np.random.default_rng(7)
+    count, sigma = 60, 0.1
+    source = rng.uniform([-20, -20, -2], [20, 20, 6], (count, 3))
+    T = yaw_transform(50.0, -20.0, 1.5, 0.8)
+    clean = source @ T[:3, :3].T + T[:3, 3]
+    draws = []
+    predicted = []
+    for _ in range(400):
+        target = clean + rng.normal(0, sigma, clean.shape)
+        R, t = weighted_kabsch(torch.as_tensor(source)[None], torch.as_tensor(target)[None],
+                               torch.ones(1, count, dtype=torch.float64))
+        R, t = R[0].numpy(), t[0].numpy()
+        T_fit = np.eye(4)
+        T_fit[:3, :3], T_fit[:3, 3] = R, t
+        draws.append(np.r_[t - T[:3, 3], _rotation_vector(R @ T[:3, :3].T)])
+        predicted.append(pose_covariance(source, target, T_fit))
+    empirical = np.cov(np.array(draws).T)
+    mean_predicted = np.mean(predicted, axis=0)
+    assert np.allclose(np.diag(mean_predicted), np.diag(empirical), rtol=0.25)
+    # Off-diagonal structure (translation / rotation coupling) agrees too.
+    scale = np.sqrt(np.outer(np.diag(empirical), np.diag(empirical)))
+    assert np.abs((mean_predicted - empirical) / scale).max() < 0.2
+    assert np.all(np.linalg.eigvalsh(mean_predicted) > 0)
+
+
+def test_covariance_caps_directions_the_inliers_do_not_constrain():
+    line = np.c_[np.linspace(-10, 10, 30), np.zeros(30), np.zeros(30)]
+    cov = pose_covariance(line, line, np.eye(4))
+    # Rotation about the line (x axis) is unobservable from collinear points.
+    assert cov[3, 3] == pytest.approx(MAX_VARIANCE, rel=1e-6)
+    assert cov[0, 0] < 1e-3 and cov[5, 5] < 1e-3
+    assert np.allclose(pose_covariance(line[:2], line[:2], np.eye(4)), np.diag([MAX_VARIANCE] * 6))
+
+
+# ----------------------------------------------------------------------------- registration
+
+
+def test_localize_recovers_a_known_pose_with_confidence(town, registrator):
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5)
+    prepared = relocalizer.load_map(town)
+    assert len(prepared.submaps) == 1 and prepared.num_points <= len(town)
+    T_true = yaw_transform(3.0, -2.0, 1.8, 2.2)
+    loc = relocalizer.localize(crop_query(town, T_true))
+    rte, rre = pose_errors(loc.transform, T_true)
+    assert rte < 0.3 and rre < 1.0, (rte, rre)
+    assert loc.accepted and loc.confidence > 0.9 and loc.num_inliers >= 12
+    assert np.all(np.linalg.eigvalsh(loc.covariance) > 0)
+    assert math.sqrt(loc.covariance[0, 0]) < 0.2  # a good fit gives a tight position covariance
+    stats = relocalizer.stats()
+    assert stats.state == "localized" and stats.poses_accepted == 1 and stats.map_submaps == 1
+
+
+def test_submaps_prior_and_gating(registrator):
+    """Two different towns 100 m apart: the query from the second is found in its tile; a prior
+    at the first town restricts the search there and the (wrong) result is not accepted."""
+    town_a = make_town_map(seed=3)
+    town_b = make_town_map(seed=4, offset=(100.0, 0.0))
+    settings = MapSettings(voxel_size=0.3, submap_size=50.0, submap_overlap=0.0, min_submap_points=200)
+    relocalizer = Relocalizer(registrator, settings, min_confidence=0.5)
+    prepared = relocalizer.load_map(np.vstack([town_a, town_b]))
+    assert len(prepared.submaps) >= 2
+    T_true = yaw_transform(98.0, 3.0, 1.8, -0.7)
+    query = crop_query(town_b, T_true)
+
+    loc = relocalizer.localize(query)
+    assert loc.submaps_searched == len(prepared.submaps)
+    rte, rre = pose_errors(loc.transform, T_true)
+    assert loc.accepted and rte < 0.3 and rre < 1.0, (rte, rre, loc.confidence)
+    assert prepared.submaps[loc.submap_index].bounds[0] > 60  # the tile over town B
+
+    relocalizer.set_prior(Prior(100.0, 0.0, radius=5.0))
+    loc = relocalizer.localize(query)
+    assert loc.submaps_searched == 1 and loc.accepted
+    # An accepted pose moves the prior to it.
+    assert (relocalizer.prior.x, relocalizer.prior.y) == pytest.approx(tuple(loc.transform[:2, 3]))
+
+    relocalizer.set_prior(Prior(0.0, 0.0, radius=5.0))
+    loc = relocalizer.localize(query)
+    assert loc.submaps_searched == 1 and not loc.accepted
+    assert relocalizer.stats().state == "low_confidence" and relocalizer.stats().poses_rejected == 1
+    assert relocalizer.prior == Prior(0.0, 0.0, radius=5.0)  # a rejected pose leaves it alone
+
+
+def test_map_descriptors_are_cached_per_map():
+    registrator = CountingRegistrator(**FAST_RECIPE)
+    rng = np.random.default_rng(3)
+    map_one = rng.uniform(0, 20, (3000, 4)).astype(np.float32)
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP)
+    first = relocalizer.load_map(map_one)
+    calls = registrator.describe_calls
+    assert relocalizer.load_map(map_one.copy()) is first  # same points: nothing recomputed
+    assert registrator.describe_calls == calls
+    second = relocalizer.load_map(map_one + np.float32(1.0))
+    assert second is not first and registrator.describe_calls == calls + 1
+    assert relocalizer.map is second and relocalizer.stats().maps_loaded == 2
+
+
+# ----------------------------------------------------------------------------- worker
+
+
+def test_worker_newest_query_wins_and_submit_never_blocks(town):
+    registrator = CountingRegistrator(**FAST_RECIPE)
+    results, errors = [], []
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5,
+                              on_localization=results.append, on_error=lambda *a: errors.append(a))
+    relocalizer.load_map(town)
+    relocalizer.start()
+    try:
+        poses = [yaw_transform(x, 0.0, 1.8, 0.3 * x) for x in range(5)]
+        queries = [QueryJob(crop_query(town, T, seed=i), stamp=i) for i, T in enumerate(poses)]
+        registrator.gate.clear()
+        assert relocalizer.submit_query(queries[0]) == "queued"
+        assert registrator.started.acquire(timeout=30)  # the worker is inside register, held
+        outcomes = []
+        start = time.perf_counter()
+        for job in queries[1:]:
+            outcomes.append(relocalizer.submit_query(job))
+        submit_seconds = time.perf_counter() - start
+        assert outcomes == ["queued", "replaced", "replaced", "replaced"]
+        assert submit_seconds < 0.05  # nothing waited for the held registration
+        stats = relocalizer.stats()
+        assert stats.pending_queries == 1 and stats.queries_dropped == 3 and stats.busy
+        registrator.gate.set()
+        assert relocalizer.wait_idle(60)
+    finally:
+        relocalizer.stop()
+    assert not errors
+    assert [r.job.stamp for r in results] == [0, 4]
+    for r in results:
+        rte, rre = pose_errors(r.transform, poses[r.job.stamp])
+        assert r.accepted and rte < 0.3 and rre < 1.0
+    stats = relocalizer.stats()
+    assert stats.queries_received == 5 and stats.queries_registered == 2 and stats.queries_dropped == 3
+
+
+def test_worker_waits_for_a_map_then_answers_the_newest_query(town, registrator):
+    results, maps = [], []
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, on_localization=results.append, on_map=maps.append)
+    relocalizer.start()
+    try:
+        T = yaw_transform(1.0, 1.0, 1.8, -1.0)
+        relocalizer.submit_query(QueryJob(crop_query(town, T, seed=1), stamp="old"))
+        relocalizer.submit_query(QueryJob(crop_query(town, T, seed=2), stamp="new"))
+        assert relocalizer.wait_idle(1.0)  # nothing to do without a map
+        assert relocalizer.stats().state == "waiting_for_map" and not results
+        relocalizer.submit_map(town, "test")
+        assert relocalizer.wait_idle(60)
+    finally:
+        relocalizer.stop()
+    assert len(maps) == 1 and [r.job.stamp for r in results] == ["new"]
+    assert relocalizer.stats().queries_dropped == 1
+
+
+def test_worker_survives_bad_maps_and_bad_queries(town, registrator):
+    results, errors = [], []
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, on_localization=results.append,
+                              on_error=lambda stage, message, job: errors.append((stage, message)))
+    relocalizer.start()
+    try:
+        relocalizer.submit_map(town, "good")
+        assert relocalizer.wait_idle(60)
+        good_map = relocalizer.map
+        relocalizer.submit_map(np.full((10, 4), np.nan, np.float32), "broken")
+        assert relocalizer.wait_idle(60)
+        assert relocalizer.map is good_map  # the previous map stays in use
+        relocalizer.submit_query(QueryJob(np.zeros((5, 4), np.float32)))  # too few points
+        assert relocalizer.wait_idle(60)
+        relocalizer.submit_query(QueryJob(crop_query(town, np.eye(4) @ yaw_transform(0, 0, 1.8, 0.4))))
+        assert relocalizer.wait_idle(60)
+    finally:
+        relocalizer.stop()
+    assert [stage for stage, _ in errors] == ["map", "registration"]
+    assert "no finite points" in errors[0][1] and "at least" in errors[1][1]
+    assert len(results) == 1 and results[0].accepted
+    stats = relocalizer.stats()
+    assert stats.map_errors == 1 and stats.registration_errors == 1 and stats.poses_accepted == 1
+
+
+def test_on_demand_mode_registers_only_requested_queries():
+    rng = np.random.default_rng(4)
+    relocalizer = Relocalizer(Registrator(**FAST_RECIPE), ONE_SUBMAP, mode="on_demand")
+    job = QueryJob(rng.uniform(0, 10, (500, 4)).astype(np.float32))
+    assert relocalizer.submit_query(job) == "ignored"
+    relocalizer.request_relocalize()
+    assert relocalizer.relocalize_requested
+    assert relocalizer.submit_query(job) == "queued"
+    assert relocalizer.submit_query(job) == "ignored"  # one request, one query
+    stats = relocalizer.stats()
+    assert stats.queries_ignored == 2 and stats.pending_queries == 1
+    with pytest.raises(ValueError, match="mode must be one of"):
+        relocalizer.mode = "sometimes"
+    with pytest.raises(ValueError, match=r"min_confidence must be in \[0, 1\]"):
+        relocalizer.min_confidence = 1.5
