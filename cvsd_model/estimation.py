@@ -52,10 +52,24 @@ def ransac_3pt(
     i2 = i2 + (i2 >= hi).long()
     triplets = torch.stack([i0, i1, i2], dim=1).to(device)
 
+    # A rigid motion preserves distances, so if all three samples of a hypothesis are inliers
+    # (residual < delta) each of its edges changes length by < 2 delta. Triplets failing that are
+    # dropped before the Kabsch fit: lossless for every hypothesis that could be supported by its
+    # own samples, and it skips most of the work when outliers dominate.
+    s_tri, t_tri = src[triplets], tgt[triplets]  # (H, 3, 3)
+    edge = [(0, 1), (1, 2), (0, 2)]
+    consistent = torch.ones(num_hypotheses, dtype=torch.bool, device=device)
+    for a, b in edge:
+        ls = torch.linalg.norm(s_tri[:, a] - s_tri[:, b], dim=-1)
+        lt = torch.linalg.norm(t_tri[:, a] - t_tri[:, b], dim=-1)
+        consistent &= (ls - lt).abs() < 2.0 * inlier_threshold
+    if not bool(consistent.any()):
+        consistent[:] = True  # nothing is consistent: score them all rather than none
+    s_tri, t_tri = s_tri[consistent], t_tri[consistent]
+
     best_T, best_key = None, None
-    for start in range(0, num_hypotheses, chunk_size):
-        tri = triplets[start:start + chunk_size]
-        R, t = weighted_kabsch(src[tri], tgt[tri])
+    for start in range(0, s_tri.shape[0], chunk_size):
+        R, t = weighted_kabsch(s_tri[start:start + chunk_size], t_tri[start:start + chunk_size])
         T = make_transform(R, t)
         inliers = _residuals(T, src, tgt) < inlier_threshold  # (H, K)
         count = inliers.sum(dim=1)

@@ -15,10 +15,19 @@ def voxel_downsample(
     """
     if points.shape[0] == 0:
         return points.clone(), torch.zeros(0, dtype=torch.long, device=points.device)
-    keys = torch.floor(points[:, :3] / voxel_size).to(torch.int64)
-    if batch_index is not None:
-        keys = torch.cat([batch_index.to(torch.int64)[:, None], keys], dim=1)
-    _, inverse, counts = torch.unique(keys, dim=0, return_inverse=True, return_counts=True)
+    cells = torch.floor(points[:, :3] / voxel_size).to(torch.int64)
+    # One int64 key per voxel (21 bits per axis): 1-D unique is far faster than unique(dim=0)
+    # on rows. Cells are offset by their minimum so any cloud within 2^21 voxels per axis packs
+    # without collisions.
+    cells = cells - cells.min(dim=0).values
+    if int(cells.max()) >= (1 << 21):
+        raise ValueError(f"cloud spans more than {1 << 21} voxels of {voxel_size} m along an axis")
+    keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+    if batch_index is None:
+        _, inverse, counts = torch.unique(keys, return_inverse=True, return_counts=True)
+    else:  # no bits left for the cloud id: unique over (cloud, key) rows
+        rows = torch.stack([batch_index.to(torch.int64), keys], dim=1)
+        _, inverse, counts = torch.unique(rows, dim=0, return_inverse=True, return_counts=True)
     sums = torch.zeros(counts.shape[0], points.shape[1], dtype=points.dtype, device=points.device)
     sums.index_add_(0, inverse, points)
     return sums / counts[:, None].to(points.dtype), inverse
@@ -49,13 +58,20 @@ def farthest_point_sampling(
     # argmax never selects it while a valid point remains. The loop is latency-bound (one small
     # kernel after another), so it reuses its buffers.
     dist = torch.where(valid, float("inf"), float("-inf")).to(pts.dtype)
-    diff = torch.empty_like(pts)
+    # Coordinates as separate (B, N) planes: each step is a handful of small element-wise kernels
+    # that stay below torch's intra-op parallel grain for typical clouds, so the loop never pays
+    # a thread hand-off per step (which dominates, and explodes when cores are shared).
+    x, y, z = (pts[..., c].contiguous() for c in range(3))
     d = torch.empty(B, N, dtype=pts.dtype, device=device)
+    tmp = torch.empty(B, N, dtype=pts.dtype, device=device)
     for k in range(m):
         chosen[:, k] = current
-        torch.sub(pts, pts[batch, current][:, None, :], out=diff)
-        diff.square_()
-        torch.sum(diff, dim=-1, out=d)
+        torch.sub(x, x[batch, current][:, None], out=d)
+        d.square_()
+        torch.sub(y, y[batch, current][:, None], out=tmp)
+        d.addcmul_(tmp, tmp)
+        torch.sub(z, z[batch, current][:, None], out=tmp)
+        d.addcmul_(tmp, tmp)
         torch.minimum(dist, d, out=dist)
         # Points already chosen have distance 0; when everything is chosen argmax returns one of
         # them (duplicate), which only happens when N < num_samples.

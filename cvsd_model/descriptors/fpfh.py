@@ -37,7 +37,7 @@ class FpfhBackend(DescriptorBackend):
             xyz = xyz[torch.linalg.norm(xyz, dim=1) <= self.cfg.max_range]
         down, _ = voxel_downsample(xyz, self.cfg.voxel_size)
         features = torch.from_numpy(compute_fpfh(down.numpy(), self.cfg))
-        index = farthest_point_sampling(down, min(self.num_superpoints, down.shape[0]))
+        index = farthest_point_sampling(down.to(torch.float32), min(self.num_superpoints, down.shape[0]))
         feats = torch.nn.functional.normalize(features[index], dim=1)
         # Points whose neighbourhood was empty get an all-zero histogram: after normalisation
         # they stay zero and match nothing (cosine 0 -> score 0).
