@@ -38,7 +38,7 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from cvsd_ros.pointcloud2 import PointCloud2Error, cloud_to_array, pack_points, stamp_to_ns
+from cvsd_ros.pointcloud2 import cloud_to_array, pack_points, stamp_to_ns
 
 __all__ = [
     "BagError",
@@ -84,8 +84,8 @@ def _open_reader(path: str | Path):
     path = Path(path)
     if not path.exists():
         raise BagError(f"bag not found: {path}")
-    reader = Reader(path)
     try:
+        reader = Reader(path)
         reader.open()
     except (ReaderError, OSError, ValueError, KeyError) as error:
         raise BagError(f"cannot open bag {path}: {error}") from None
@@ -278,20 +278,24 @@ def write_demo_bag(
     beams: int = 32,
     seed: int = 0,
     storage: str = "mcap",
+    map_scans: int = 1,
     map_voxel: float = 0.25,
-    map_radius: float = 40.0,
-    max_range: float = 60.0,
     rate_hz: float = 10.0,
     start_ns: int = 1_700_000_000 * 1_000_000_000,
     progress: bool = True,
 ) -> DemoBag:
     """Simulate a drive through a seeded town and write it as a rosbag2 directory.
 
-    Topics: ``/map_points`` (one PointCloud2 in frame ``map``: scans from an earlier drive 2.5 m
-    to the side, voxel-averaged at `map_voxel` and cropped to `map_radius` around the drive),
-    ``/velodyne_points`` (`frames` scans at `rate_hz` in frame ``velodyne``) and
-    ``/ground_truth/pose`` (PoseStamped of the sensor in ``map``, same stamps as the scans).
-    Bag time equals header stamp. Everything is reproducible from `seed`.
+    Topics: ``/map_points`` (one PointCloud2 in frame ``map``), ``/velodyne_points`` (`frames`
+    scans at `rate_hz` in frame ``velodyne``) and ``/ground_truth/pose`` (PoseStamped of the
+    sensor in ``map``, same stamps as the scans). Bag time equals header stamp. Everything is
+    reproducible from `seed`.
+
+    The map is `map_scans` scans of the same sensor taken 2.5 m to the side of the drive
+    (evenly spread over +-30 m around its midpoint), voxel-averaged at `map_voxel`. The default
+    is one scan: with the classical FPFH backend a single-viewpoint map keeps the map's
+    histograms like those of a query scan (same occlusions); an aggregated map
+    (``map_scans > 1``) is more realistic and a much harder case for FPFH.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
@@ -299,31 +303,23 @@ def write_demo_bag(
 
     if storage not in STORAGES:
         raise BagError(f"storage must be one of {', '.join(STORAGES)}, got {storage!r}")
-    if frames < 1:
-        raise BagError(f"frames must be >= 1, got {frames}")
-    if rate_hz <= 0 or map_voxel <= 0 or map_radius <= 0:
-        raise BagError("rate_hz, map_voxel and map_radius must be > 0")
+    if frames < 1 or map_scans < 1:
+        raise BagError(f"frames and map_scans must be >= 1, got {frames} and {map_scans}")
+    if not (rate_hz > 0 and map_voxel > 0):
+        raise BagError(f"rate_hz and map_voxel must be > 0, got {rate_hz} and {map_voxel}")
     out = Path(out)
     if out.exists():
         raise BagError(f"{out} exists already; rosbag2 writers only create new bags")
 
     scene = make_urban_scene(seed)
-    sensor = SpinningLidar(beams=beams, max_range=max_range)
+    sensor = SpinningLidar(beams=beams)
     poses = demo_trajectory(scene, frames, rate_hz=rate_hz)
-    # The "earlier drive" the prior map comes from: the other side of the street, a scan
-    # every 4 m covering the query drive and 30 m beyond either end.
     centre = poses[:, :2, 3].mean(axis=0)
-    direction = poses[-1, :2, 3] - poses[0, :2, 3]
-    direction = direction / np.linalg.norm(direction) if np.linalg.norm(direction) > 0 else \
-        poses[0, :2, 0]
-    normal = np.array([-direction[1], direction[0]])
-    map_poses = []
-    for along in np.arange(-30.0, 30.0 + 1e-9, 4.0):
-        T = poses[0].copy()
-        T[:2, 3] = centre + direction * along + normal * 2.5
-        map_poses.append(T)
-    map_points = make_map(scene, np.array(map_poses), sensor, voxel_size=map_voxel, seed=seed + 1000)
-    map_points = map_points[np.linalg.norm(map_points[:, :2] - centre, axis=1) <= map_radius]
+    direction, normal = poses[0, :2, 0], poses[0, :2, 1]  # heading and left of the first pose
+    map_poses = np.tile(poses[0], (map_scans, 1, 1))
+    alongs = np.linspace(-30.0, 30.0, map_scans) if map_scans > 1 else np.zeros(1)
+    map_poses[:, :2, 3] = centre + alongs[:, None] * direction + 2.5 * normal
+    map_points = make_map(scene, map_poses, sensor, voxel_size=map_voxel, seed=seed + 1000)
 
     period_ns = int(round(1e9 / rate_hz))
     stamps = [start_ns + (k + 1) * period_ns for k in range(frames)]
@@ -538,34 +534,42 @@ def play_bag(
     topics: Sequence[str] | None = None,
     loop: bool = False,
     latched_topics: Iterable[str] = (),
+    remap: dict[str, str] | None = None,
     delay: float = 0.0,
     wait_for_subscribers: float = 0.0,
+    ack_timeout: float = 5.0,
     stop_event: threading.Event | None = None,
     progress: bool = True,
 ) -> int:
     """Publish a bag through `node` with the recorded timing divided by `rate`.
 
-    Publishers are created on `node` for each played topic; `delay` seconds pass before the
+    Publishers are created on `node` for each played topic (renamed by `remap`, recorded name
+    -> published name; latching is decided on the recorded name); `delay` seconds pass before the
     first message (time for DDS discovery), and with `wait_for_subscribers` > 0 playback
     starts as soon as every publisher has a subscriber, or after that many seconds. `loop`
-    repeats until `stop_event` is set. Returns the number of messages published.
+    repeats until `stop_event` is set. Before returning, waits up to `ack_timeout` seconds for
+    matched subscribers to acknowledge everything. Returns the number of messages published.
     """
     if not rate > 0 or not math.isfinite(rate):
         raise BagError(f"rate must be a positive number, got {rate}")
     stop_event = stop_event or threading.Event()
+    remap = dict(remap or {})
     reader = _open_reader(path)
     try:
         connections = _connections(reader, path, topics)
         total = sum(c.msgcount for c in connections)
         if total == 0:
             raise BagError(f"bag {path} has no messages on {', '.join(c.topic for c in connections) or 'any topic'}")
-        publishers = {}
+        publishers, msgtypes = {}, {}
         for c in connections:
+            if msgtypes.setdefault(c.topic, c.msgtype) != c.msgtype:
+                raise BagError(f"topic {c.topic} in {path} carries two types, {msgtypes[c.topic]} "
+                               f"and {c.msgtype}; play it with --topics excluding it")
             if c.topic in publishers:
                 continue
             latched = is_latched_topic(c.topic, c.ext.offered_qos_profiles, latched_topics)
-            publishers[c.topic] = node.create_publisher(message_class(c.msgtype), c.topic,
-                                                        _playback_qos(latched))
+            publishers[c.topic] = node.create_publisher(
+                message_class(c.msgtype), remap.get(c.topic, c.topic), _playback_qos(latched))
         deadline = time.monotonic() + max(wait_for_subscribers, 0.0)
         while wait_for_subscribers > 0 and time.monotonic() < deadline and not stop_event.is_set():
             if all(p.get_subscription_count() > 0 for p in publishers.values()):
@@ -591,6 +595,12 @@ def play_bag(
                     break
         finally:
             bar.close()
+        # Reliable delivery is only complete once subscribers acknowledged; a caller that
+        # exits right after playback (the CLI) would otherwise lose the last messages.
+        from rclpy.duration import Duration
+
+        for publisher in publishers.values():
+            publisher.wait_for_all_acked(Duration(seconds=ack_timeout))
         return published
     finally:
         reader.close()
@@ -608,6 +618,13 @@ def _parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), yaml.safe_load(value)
 
 
+def _parse_remap(text: str) -> tuple[str, str]:
+    source, sep, target = text.partition(":=")
+    if not sep or not source or not target:
+        raise argparse.ArgumentTypeError(f"expected FROM:=TO, got {text!r}")
+    return source, target
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cvsd-bag", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -619,6 +636,8 @@ def _build_parser() -> argparse.ArgumentParser:
     play.add_argument("--loop", action="store_true", help="repeat until interrupted")
     play.add_argument("--latched-topics", nargs="+", default=[],
                       help="also publish these reliable + transient_local")
+    play.add_argument("--remap", nargs="+", default=[], type=_parse_remap, metavar="FROM:=TO",
+                      help="publish recorded topic FROM as TO")
     play.add_argument("--delay", type=float, default=1.0,
                       help="seconds to wait before the first message, for discovery (default 1)")
     play.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
@@ -645,6 +664,8 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--beams", type=int, default=32)
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--storage", choices=STORAGES, default="mcap")
+    demo.add_argument("--map-scans", type=int, default=1,
+                      help="scans aggregated into the map (default 1, see write_demo_bag)")
     demo.add_argument("--map-voxel", type=float, default=0.25, help="map voxel size, m")
     return parser
 
@@ -657,7 +678,7 @@ def _run_play(args) -> int:
     node = rclpy.create_node("cvsd_bag_player")
     try:
         count = play_bag(args.bag, node, rate=args.rate, topics=args.topics, loop=args.loop,
-                         latched_topics=args.latched_topics, delay=args.delay,
+                         latched_topics=args.latched_topics, remap=dict(args.remap), delay=args.delay,
                          wait_for_subscribers=args.wait_for_subscribers)
         print(f"published {count} messages from {args.bag}")
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -685,7 +706,8 @@ def _run_register(args) -> int:
 
 def _run_make_demo(args) -> int:
     demo = write_demo_bag(args.out, frames=args.frames, beams=args.beams, seed=args.seed,
-                          storage=args.storage, map_voxel=args.map_voxel)
+                          storage=args.storage, map_scans=args.map_scans,
+                          map_voxel=args.map_voxel)
     print(f"wrote {demo.path} ({demo.storage}): map {len(demo.map_points)} points on {MAP_TOPIC}, "
           f"{len(demo.query_points)} scans on {QUERY_TOPIC}, ground truth on {GT_TOPIC}")
     return 0

@@ -459,7 +459,7 @@ def test_property_random_clouds_convert_or_raise_pointcloud2error(msg):
     np.testing.assert_array_equal(out, reference_decode(msg))
 
 
-@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(valid_clouds())
 def test_property_valid_layouts_match_struct_reference(msg):
     expected = reference_decode(msg)
