@@ -22,7 +22,8 @@ register_node:
     mode: continuous          # continuous: register every query (newest wins) | on_demand: only after ~/relocalize
     query_qos: sensor_data    # sensor_data (best effort, as LiDAR drivers publish) | reliable
     map_voxel_size: 0.2       # [m] map downsampling before splitting into submaps (0 keeps all points)
-    submap_size: 100.0        # [m] edge of the square XY submaps a large map is split into (0 never splits)
+    submap_size: 100.0        # [m] edge of the square XY submaps a large map is split into (0 never splits);
+                              # about a scan's footprint, so a submap's superpoints are as dense as a scan's
     submap_overlap: 60.0      # [m] overlap of neighbouring submaps: about the diameter a scan covers
     min_submap_points: 500    # submaps with fewer points (after downsampling) are not searched
     prior_radius: 30.0        # [m] with an /initialpose hint, search submaps within this distance of it

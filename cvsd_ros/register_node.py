@@ -20,6 +20,11 @@ Service
     ~/relocalize            std_srvs/Trigger   forget the position hint and search the whole map;
                                                in mode on_demand, register the next query
 
+QoS: query_qos sensor_data (best effort) matches LiDAR drivers that publish best effort. Between
+processes, Fast DDS with default socket/shared-memory sizes loses many large best-effort clouds
+(measured: 2 of 20 clouds of 640 kB arrived); when the publisher is reliable (a bag player, most
+ROS 2 drivers' default QoS) set query_qos:=reliable, which got 20 of 20.
+
 A pose is published only when confidence >= min_confidence; below it, only ~/confidence and a
 WARN diagnostic. All slow work (describing the map, registering) runs on one worker thread with
 a one-slot, newest-wins query queue, so callbacks return in milliseconds whatever the
@@ -242,6 +247,13 @@ def _pose_fields(T: np.ndarray, pose) -> None:
     pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = float(x), float(y), float(z), float(w)
 
 
+def _stamp_text(stamp: Any) -> str:
+    """'sec.nanosec' of a builtin_interfaces/Time ('' for none): names the query a result is for."""
+    if stamp is None or not hasattr(stamp, "sec"):
+        return ""
+    return f"{stamp.sec}.{stamp.nanosec:09d}"
+
+
 def _key_values(values: dict[str, Any]) -> list[KeyValue]:
     def text(v: Any) -> str:
         if isinstance(v, float):
@@ -366,9 +378,12 @@ class RegisterNode(Node):
     def _make_registrator(self) -> Registrator:
         try:
             config = load_config(**self.recipe_overrides())
-            return Registrator(config)
-        except (ConfigError, ValueError, OSError) as exc:
+        except ConfigError as exc:
             raise RegisterNodeError(f"invalid registration recipe: {exc}") from exc
+        try:
+            return Registrator(config)
+        except Exception as exc:  # unknown backend, unreadable checkpoint, missing device, ...
+            raise RegisterNodeError(f"cannot build the registration pipeline: {exc}") from exc
 
     def _validate_parameter_change(self, parameters: list[Parameter]) -> SetParametersResult:
         for parameter in parameters:
@@ -456,7 +471,14 @@ class RegisterNode(Node):
 
     # -- outputs (worker thread) ------------------------------------------------------------
 
+    def _shutting_down(self) -> bool:
+        # After Ctrl-C the context goes down before the worker is joined; a registration that
+        # finishes in that window has nobody left to tell.
+        return not self.context.ok()
+
     def _publish_localization(self, loc: Localization) -> None:
+        if self._shutting_down():
+            return
         self.confidence_pub.publish(Float32(data=float(loc.confidence)))
         if loc.accepted:
             stamped = PoseStamped()
@@ -482,12 +504,16 @@ class RegisterNode(Node):
         self.publish_diagnostics()
 
     def _on_map_ready(self, prepared: SubmapMap) -> None:
+        if self._shutting_down():
+            return
         self.get_logger().info(
             f"map ready: {prepared.num_input_points} points -> {prepared.num_points} after downsampling, "
             f"{len(prepared.submaps)} submap(s) described in {prepared.describe_seconds:.1f} s")
         self.publish_diagnostics()
 
     def _on_worker_error(self, stage: str, message: str, job: Any) -> None:
+        if self._shutting_down():
+            return
         self.get_logger().error(f"{stage} failed: {message}", throttle_duration_sec=2.0)
         self.publish_diagnostics()
 
@@ -540,6 +566,8 @@ class RegisterNode(Node):
             "latency_mean_ms": latency["mean"] * 1e3,
             "latency_max_ms": latency["max"] * 1e3,
             "registration_ms": stats.last_registration_seconds * 1e3,
+            "last_query_stamp": _stamp_text(stats.last_query_stamp),
+            "worker_busy": stats.busy,
             "map_input_points": stats.map_input_points,
             "map_points": stats.map_points,
             "map_submaps": stats.map_submaps,
@@ -587,9 +615,12 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            executor.shutdown()
+            node.destroy_node()
+            rclpy.try_shutdown()
+        except KeyboardInterrupt:  # a second Ctrl-C while stopping: stop anyway
+            pass
     return 0
 
 

@@ -37,6 +37,7 @@ from cvsd_model.registration import Registrator, RegistrationResult
 
 __all__ = [
     "MODES",
+    "Cancelled",
     "MapSettings",
     "Submap",
     "SubmapMap",
@@ -224,11 +225,16 @@ def map_fingerprint(points: np.ndarray, settings: MapSettings) -> str:
     return digest.hexdigest()
 
 
+class Cancelled(Exception):
+    """The relocalizer is stopping; the work in progress was abandoned."""
+
+
 def build_map(points: np.ndarray, settings: MapSettings, registrator: Registrator,
-              fingerprint: str | None = None) -> SubmapMap:
+              fingerprint: str | None = None, cancelled: Callable[[], bool] = lambda: False) -> SubmapMap:
     """Downsample, split and describe a map (the slow step: run it once per map).
 
-    Raises ValueError when the map has no finite points or no submap large enough to describe.
+    Raises ValueError when the map has no finite points or no submap large enough to describe,
+    Cancelled when `cancelled()` turns true between two submaps.
     """
     points = np.asarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] < 3:
@@ -248,6 +254,8 @@ def build_map(points: np.ndarray, settings: MapSettings, registrator: Registrato
         )
     described, failures = [], []
     for submap in submaps:
+        if cancelled():
+            raise Cancelled("map description abandoned")
         try:
             submap.descriptors = registrator.describe(submap.points)
         except ValueError as exc:  # e.g. a sparse edge tile: too few points for the backend
@@ -393,6 +401,7 @@ class RelocalizerStats:
     last_inliers: int = 0
     last_registration_seconds: float = float("nan")
     last_error: str = ""
+    last_query_stamp: Any = None      # stamp of the query behind last_confidence
     pending_queries: int = 0          # 0 or 1: the slot
     busy: bool = False
 
@@ -496,7 +505,10 @@ class Relocalizer:
         with self._lock:
             self._stats.state = "describing_map"
         try:
-            prepared = build_map(points, self.map_settings, self.registrator, fingerprint)
+            prepared = build_map(points, self.map_settings, self.registrator, fingerprint,
+                                 cancelled=lambda: self._closed)
+        except Cancelled:
+            raise
         except Exception as exc:
             with self._lock:
                 self._stats.map_errors += 1
@@ -530,6 +542,8 @@ class Relocalizer:
             best: tuple[RegistrationResult, Submap] | None = None
             failures = []
             for submap in candidates:
+                if self._closed:
+                    raise Cancelled("registration abandoned")
                 try:
                     result = self.registrator.register(query, submap.descriptors)
                 except ValueError as exc:  # e.g. no correspondences with this tile
@@ -539,9 +553,12 @@ class Relocalizer:
                     best = (result, submap)
             if best is None:
                 raise ValueError(f"registration failed against all {len(candidates)} submaps: {failures[0]}")
+        except Cancelled:
+            raise
         except Exception as exc:
             with self._lock:
                 self._stats.queries_registered += 1
+                self._stats.last_query_stamp = job.stamp
                 self._stats.registration_errors += 1
                 self._stats.last_error = f"registration: {exc}"
                 self._stats.state = "registration_failed"
@@ -564,6 +581,7 @@ class Relocalizer:
         )
         with self._lock:
             self._stats.queries_registered += 1
+            self._stats.last_query_stamp = job.stamp
             self._stats.last_confidence = localization.confidence
             self._stats.last_inliers = localization.num_inliers
             self._stats.last_registration_seconds = seconds
@@ -585,8 +603,9 @@ class Relocalizer:
         self._thread = threading.Thread(target=self._run, name="relocalizer", daemon=True)
         self._thread.start()
 
-    def stop(self, timeout: float | None = 5.0) -> None:
-        """Stop the worker after the job in progress (waiting jobs are discarded)."""
+    def stop(self, timeout: float | None = 30.0) -> None:
+        """Stop the worker: waiting jobs are discarded and the job in progress is abandoned at
+        its next submap (one describe/register call at most)."""
         with self._wake:
             self._closed = True
             self._wake.notify_all()
@@ -664,6 +683,8 @@ class Relocalizer:
                     points, source = job
                     try:
                         prepared = self.load_map(points, source)
+                    except Cancelled:
+                        return
                     except Exception as exc:  # bad map: report, keep the previous one
                         self._safe_call(self.on_error, "map", f"{exc}", source)
                     else:
@@ -671,6 +692,8 @@ class Relocalizer:
                 else:
                     try:
                         localization = self.localize(job)
+                    except Cancelled:
+                        return
                     except Exception as exc:
                         self._safe_call(self.on_error, "registration", f"{exc}", job)
                     else:

@@ -345,7 +345,8 @@ def broken_clouds(draw):
         elif corruption == "nan":
             msg.fields = [PointField(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")]
             msg.point_step, msg.row_step, msg.height, msg.width = 12, 12 * num_points, 1, num_points
-            data = bytearray(np.full((num_points, 3), np.nan, np.float32).tobytes())
+            msg.is_bigendian = False
+            data = bytearray(np.full((num_points, 3), np.nan, "<f4").tobytes())
         elif corruption == "few_points":  # valid, but too few points to register
             cloud = array_to_cloud(np.random.default_rng(num_points).uniform(-5, 5, (min(num_points, 99), 4)), "v")
             msg.fields, msg.height, msg.width = cloud.fields, cloud.height, cloud.width
@@ -357,43 +358,49 @@ def broken_clouds(draw):
     return msg
 
 
-@pytest.fixture(scope="module")
-def fuzz_node(context):
+def test_malformed_clouds_are_counted_and_never_crash_the_node(context, town):
+    """Thousands of broken clouds on both inputs: each is rejected with a message and counted,
+    none reaches the worker, no pose comes out; then a good query is registered as usual."""
     node = build_node(context, FAST_PARAMS, start_worker=False)
-    yield node
-    node.destroy_node()
+    recorder = Recorder(node)
+    fed = []
 
+    @settings(max_examples=2500, deadline=None, database=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    @given(msg=broken_clouds(), as_map=st.booleans())
+    def feed(msg, as_map):
+        before = node.relocalizer.stats()
+        if as_map:
+            msg.header.frame_id = "map"
+            node.on_map(msg)
+        else:
+            node.on_query(msg)
+        after = node.relocalizer.stats()
+        assert after.bad_messages == before.bad_messages + 1
+        assert after.queries_received == before.queries_received and after.pending_queries == 0
+        assert node.relocalizer._map_slot is None  # no map handed to the worker either
+        assert after.last_error.startswith("rejected")
+        fed.append(as_map)
 
-@settings(max_examples=2500, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                    HealthCheck.too_slow])
-@given(msg=broken_clouds(), as_map=st.booleans())
-def test_malformed_clouds_are_counted_and_never_crash(fuzz_node, msg, as_map):
-    before = fuzz_node.relocalizer.stats()
-    if as_map:
-        msg.header.frame_id = "map"
-        fuzz_node.on_map(msg)
-    else:
-        fuzz_node.on_query(msg)
-    after = fuzz_node.relocalizer.stats()
-    assert after.bad_messages == before.bad_messages + 1
-    assert after.queries_received == before.queries_received and after.pending_queries == 0
-    assert after.last_error.startswith("rejected")
+    try:
+        feed()
+        assert len(fed) >= 2000 and 0 < sum(fed) < len(fed)  # both inputs were exercised
+        assert recorder.poses == [] and recorder.confidences == []
+        status = node.diagnostic_status()
+        assert status.level == DiagnosticStatus.WARN and "rejected" in status.message
+        assert int(diagnostic_values(status)["bad_messages"]) == len(fed)
 
-
-def test_node_still_works_after_malformed_clouds(fuzz_node, town):
-    """Run after the fuzz test on the same node: it registers a good query as before."""
-    recorder = Recorder(fuzz_node)
-    fuzz_node.relocalizer.start()
-    fuzz_node.on_map(array_to_cloud(town, "map"))
-    assert fuzz_node.relocalizer.wait_idle(60)
-    T_true = yaw_transform(0.5, 0.5, 1.8, 2.9)
-    fuzz_node.on_query(array_to_cloud(crop_query(town, T_true), "velodyne"))
-    assert fuzz_node.relocalizer.wait_idle(60)
-    assert len(recorder.poses) == 1
-    rte, rre = pose_errors(pose_to_matrix(recorder.poses[0].pose), T_true)
-    assert rte < 0.3 and rre < 1.0
-    stats = fuzz_node.relocalizer.stats()
-    assert stats.bad_messages >= 1000 and stats.poses_accepted == 1
+        node.relocalizer.start()
+        node.on_map(array_to_cloud(town, "map"))
+        assert node.relocalizer.wait_idle(60)
+        T_true = yaw_transform(0.5, 0.5, 1.8, 2.9)
+        node.on_query(array_to_cloud(crop_query(town, T_true), "velodyne"))
+        assert node.relocalizer.wait_idle(60)
+        assert len(recorder.poses) == 1
+        rte, rre = pose_errors(pose_to_matrix(recorder.poses[0].pose), T_true)
+        assert rte < 0.3 and rre < 1.0
+    finally:
+        node.destroy_node()
 
 
 # ----------------------------------------------------------------------------- DDS round trip

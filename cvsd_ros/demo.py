@@ -1,0 +1,319 @@
+"""cvsd-demo: the whole product on one machine, from nothing.
+
+1. writes a simulated demo bag (cvsd_ros.bag: /map_points, /velodyne_points at 10 Hz,
+   /ground_truth/pose), unless --bag names an existing one;
+2. starts register_node as its own process, exactly as a user would:
+   register_node --ros-args --params-file config/register_node.yaml
+                 -r query_points:=/velodyne_points -r map_points:=/map_points -p query_qos:=reliable
+   (reliable because the bag player publishes reliably: see the note in README / register_node);
+3. plays the map, waits until the node has described it, then plays the scans and ground truth;
+4. prints one row per registered scan (stamp, x, y, yaw, error against ground truth, confidence)
+   and a summary, and exits non-zero if the node died or nothing was registered.
+
+Scans arrive faster than a CPU registers them; the node keeps only the newest waiting scan, so
+at --rate 1 most scans are skipped (shown in the summary); the default --rate 0.05 registers
+most of them on a CPU.
+
+DDS: unless the user has set them, the demo sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a
+ROS_DOMAIN_ID of its own for itself and its children, so the demo never talks to robots on the
+network. (The node itself never sets these.)
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DEMO_NODE = "register_node"
+
+
+def _stamp_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _stamp_text(ns: int) -> str:
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    return f"{sec}.{nanosec:09d}"
+
+
+def _pose_matrix(pose) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    q = pose.orientation
+    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
+    return T
+
+
+def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation error m, rotation error deg) of an estimated pose against ground truth."""
+    translation = float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))
+    cos = (np.trace(T_est[:3, :3].T @ T_true[:3, :3]) - 1.0) / 2.0
+    return translation, math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
+
+
+def _yaw_deg(T: np.ndarray) -> float:
+    return math.degrees(math.atan2(T[1, 0], T[0, 0]))
+
+
+def local_dds_environment(environ: dict[str, str]) -> dict[str, str]:
+    """Keep the demo on this machine: localhost discovery and an own domain, unless set."""
+    if "ROS_AUTOMATIC_DISCOVERY_RANGE" not in environ:
+        environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    if "ROS_DOMAIN_ID" not in environ:
+        environ["ROS_DOMAIN_ID"] = str(20 + os.getpid() % 80)
+    return environ
+
+
+class DemoListener:
+    """Records the node's poses and diagnostics and the ground truth (runs in a spin thread)."""
+
+    def __init__(self, node, node_name: str):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseStamped
+
+        self.lock = threading.Lock()
+        self.poses: dict[int, np.ndarray] = {}        # query stamp -> published T_map_query
+        self.ground_truth: dict[int, np.ndarray] = {}
+        self.results: dict[int, dict[str, str]] = {}  # query stamp -> diagnostics values
+        self.latest: dict[str, str] = {}
+        self.latest_at = -math.inf
+        node.create_subscription(PoseStamped, f"/{node_name}/pose", self._on_pose, 50)
+        node.create_subscription(PoseStamped, "/ground_truth/pose", self._on_truth, 50)
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
+        self.node_name = node_name
+
+    def _on_pose(self, msg) -> None:
+        with self.lock:
+            self.poses[_stamp_ns(msg.header.stamp)] = _pose_matrix(msg.pose)
+
+    def _on_truth(self, msg) -> None:
+        with self.lock:
+            self.ground_truth[_stamp_ns(msg.header.stamp)] = _pose_matrix(msg.pose)
+
+    def _on_diagnostics(self, msg) -> None:
+        for status in msg.status:
+            if not status.name.startswith(f"{self.node_name}:"):
+                continue
+            values = {kv.key: kv.value for kv in status.values}
+            values["message"] = status.message
+            with self.lock:
+                self.latest, self.latest_at = values, time.monotonic()
+                stamp = values.get("last_query_stamp", "")
+                if stamp and values.get("state") in ("localized", "low_confidence", "registration_failed"):
+                    sec, _, nanosec = stamp.partition(".")
+                    self.results.setdefault(int(sec) * 1_000_000_000 + int(nanosec), values)
+
+    def state(self) -> dict[str, str]:
+        return self.state_with_time()[0]
+
+    def state_with_time(self) -> tuple[dict[str, str], float]:
+        with self.lock:
+            return dict(self.latest), self.latest_at
+
+
+def _wait(condition, timeout: float, process: subprocess.Popen) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        if process.poll() is not None:
+            return False
+        time.sleep(0.1)
+    return condition()
+
+
+def _tail(path: Path, lines: int = 30) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cvsd-demo", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--bag", type=Path, help="demo bag to play (made here if it does not exist); "
+                                                 "default: a new one in a temporary folder")
+    parser.add_argument("--frames", type=int, default=10, help="scans in a new demo bag (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of a new demo bag's town (default 0)")
+    parser.add_argument("--rate", type=float, default=0.05,
+                        help="playback speed, 1 = real time (10 Hz scans); default 0.05, a scan every 2 s, "
+                             "about what one CPU registration takes")
+    parser.add_argument("--params-file", type=Path,
+                        help="node parameters (default: config/register_node.yaml of this package)")
+    parser.add_argument("--map-timeout", type=float, default=300.0,
+                        help="seconds to wait for the node to describe the map (default 300)")
+    parser.add_argument("--timeout", type=float, default=300.0,
+                        help="seconds to wait for the last registration after playback (default 300)")
+    parser.add_argument("--keep", action="store_true", help="keep the temporary folder (bag and node log)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not args.rate > 0:
+        print("cvsd-demo: --rate must be > 0", file=sys.stderr)
+        return 2
+    local_dds_environment(os.environ)  # this process and, through it, the node's
+
+    from cvsd_ros import bag as bagtool
+    from cvsd_ros.register_node import RegisterNodeError, default_params_file
+
+    workdir = Path(tempfile.mkdtemp(prefix="cvsd_demo_"))
+    bag_path = args.bag or workdir / "demo_bag"
+    try:
+        params_file = args.params_file or default_params_file()
+    except RegisterNodeError as exc:
+        print(f"cvsd-demo: {exc}", file=sys.stderr)
+        return 2
+    print(f"cvsd-demo: ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']} "
+          f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
+    if not bag_path.exists():
+        try:
+            demo = bagtool.write_demo_bag(bag_path, frames=args.frames, seed=args.seed, progress=False)
+        except ValueError as exc:
+            print(f"cvsd-demo: cannot make the demo bag: {exc}", file=sys.stderr)
+            return 2
+        print(f"cvsd-demo: wrote {bag_path}: map of {len(demo.map_points)} points, "
+              f"{len(demo.query_points)} scans")
+    node_log = workdir / "register_node.log"
+    # The bag player publishes reliably; a reliable subscription then gets every scan between
+    # processes (best effort loses most large clouds over Fast DDS's default UDP/SHM buffers).
+    command = [sys.executable, "-m", "cvsd_ros.register_node", "--ros-args", "--params-file", str(params_file),
+               "-r", f"query_points:={bagtool.QUERY_TOPIC}", "-r", f"map_points:={bagtool.MAP_TOPIC}",
+               "-p", "query_qos:=reliable"]
+    print("cvsd-demo: starting " + " ".join(["register_node"] + command[3:]))
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    log_file = open(node_log, "w")
+    process = subprocess.Popen(command, env=env, stdout=log_file, stderr=subprocess.STDOUT)
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    rclpy.init()
+    node = rclpy.create_node("cvsd_demo")
+    listener = DemoListener(node, DEMO_NODE)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    failure = ""
+    try:
+        bagtool.play_bag(bag_path, node, topics=[bagtool.MAP_TOPIC], wait_for_subscribers=30.0, progress=False)
+        print("cvsd-demo: map published; waiting for the node to describe it ...")
+        if not _wait(lambda: listener.state().get("state") in ("waiting_for_query", "localized", "low_confidence"),
+                     args.map_timeout, process):
+            failure = "the node died" if process.poll() is not None else \
+                f"the node did not report a ready map in {args.map_timeout:.0f} s ({listener.state().get('message', 'no diagnostics')})"
+        else:
+            print(f"cvsd-demo: {listener.state().get('message', '')}; playing scans at rate {args.rate}")
+            bagtool.play_bag(bag_path, node, topics=[bagtool.QUERY_TOPIC, bagtool.GT_TOPIC],
+                                      rate=args.rate, wait_for_subscribers=10.0, delay=1.0, progress=False)
+
+            played_at = time.monotonic()
+
+            def settled() -> bool:
+                # Idle as seen by a diagnostics message sent well after the last scan went out.
+                state, received_at = listener.state_with_time()
+                return (received_at > played_at + 1.0 and state.get("queries_pending") == "0"
+                        and state.get("worker_busy") == "False")
+
+            if not _wait(settled, args.timeout, process):
+                failure = "the node died" if process.poll() is not None else \
+                    f"registrations still running after {args.timeout:.0f} s"
+    except KeyboardInterrupt:
+        failure = "interrupted"
+    finally:
+        time.sleep(0.3)  # the last pose/diagnostics in flight
+        died = process.poll() is not None
+        if not died:
+            process.send_signal(signal.SIGINT)
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        log_file.close()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        spinner.join(timeout=5)
+
+    status = _report(listener, died=died, returncode=process.returncode, failure=failure, node_log=node_log)
+    if args.keep or status != 0:
+        print(f"cvsd-demo: bag and node log kept in {workdir}")
+    else:
+        shutil.rmtree(workdir, ignore_errors=True)
+    return status
+
+
+def _report(listener: DemoListener, *, died: bool, returncode: int | None, failure: str, node_log: Path) -> int:
+    with listener.lock:
+        results = dict(listener.results)
+        poses = dict(listener.poses)
+        truth = dict(listener.ground_truth)
+        final = dict(listener.latest)
+    header = f"{'stamp':>20} {'x [m]':>9} {'y [m]':>9} {'yaw [deg]':>9} {'err [m]':>8} {'err [deg]':>9} " \
+             f"{'confidence':>10}  result"
+    print()
+    print(header)
+    print("-" * len(header))
+    errors = []
+    for stamp in sorted(set(results) | set(poses)):
+        values = results.get(stamp, {})
+        confidence = values.get("confidence", "?")
+        T = poses.get(stamp)
+        if T is None:
+            why = "error" if values.get("state") == "registration_failed" else "below min_confidence"
+            print(f"{_stamp_text(stamp):>20} {'-':>9} {'-':>9} {'-':>9} {'-':>8} {'-':>9} {confidence:>10}  "
+                  f"no pose ({why})")
+            continue
+        error = pose_error(T, truth[stamp]) if stamp in truth else None
+        if error:
+            errors.append(error)
+        err_m, err_deg = (f"{error[0]:.3f}", f"{error[1]:.2f}") if error else ("?", "?")
+        print(f"{_stamp_text(stamp):>20} {T[0, 3]:9.2f} {T[1, 3]:9.2f} {_yaw_deg(T):9.2f} {err_m:>8} {err_deg:>9} "
+              f"{confidence:>10}  pose")
+    print()
+    scans = len(truth)
+    registered = int(final.get("queries_registered", "0"))
+    print(f"scans played {scans}, registered {registered}, skipped (newest wins) {final.get('queries_dropped', '?')}, "
+          f"poses published {len(poses)}, below min_confidence {final.get('poses_rejected', '?')}, "
+          f"bad messages {final.get('bad_messages', '?')}")
+    if errors:
+        rte, rre = np.array(errors).T
+        success = np.mean((rte < 0.5) & (rre < 1.0)) * 100
+        print(f"published poses vs ground truth: median {np.median(rte):.3f} m / {np.median(rre):.2f} deg, "
+              f"max {rte.max():.3f} m / {rre.max():.2f} deg, within 0.5 m & 1 deg: {success:.0f}%")
+    if final:
+        print(f"latency receipt -> pose: mean {final.get('latency_mean_ms', '?')} ms, max {final.get('latency_max_ms', '?')} ms; "
+              f"map {final.get('map_points', '?')} points in {final.get('map_submaps', '?')} submap(s)")
+    if died:
+        print(f"cvsd-demo: register_node died (exit code {returncode}); its log:\n{_tail(node_log)}", file=sys.stderr)
+        return 1
+    if returncode not in (0, None):
+        print(f"cvsd-demo: register_node exited with code {returncode}; its log:\n{_tail(node_log)}", file=sys.stderr)
+        return 1
+    if failure:
+        print(f"cvsd-demo: {failure}; node log:\n{_tail(node_log)}", file=sys.stderr)
+        return 1
+    if registered == 0:
+        print("cvsd-demo: the node registered no scan", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
