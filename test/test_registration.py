@@ -124,11 +124,11 @@ def test_one_off_register_on_simulated_scene():
 
     scene = make_urban_scene(seed=3)
     sensor = SpinningLidar(beams=32)
-    T_world_a = np.eye(4)
-    T_world_a[:3, 3] = [0.0, 0.0, 1.8]
-    T_world_b = np.eye(4)
-    T_world_b[:3, :3] = rotation_about_axis([0, 0, 1], np.radians(120.0))
-    T_world_b[:3, 3] = [4.0, -3.0, 1.8]
+    T_world_a = scene.random_sensor_poses(1, seed=4)[0]
+    # The second scan: 2 m further along, turned by 120 degrees (no initial guess is given).
+    T_world_b = T_world_a.copy()
+    T_world_b[:3, :3] = T_world_a[:3, :3] @ rotation_about_axis([0, 0, 1], np.radians(120.0))
+    T_world_b[:3, 3] = T_world_a[:3, 3] + T_world_a[:3, 0] * 2.0
     scan_a = simulate_scan(scene, sensor, T_world_a, seed=1)
     scan_b = simulate_scan(scene, sensor, T_world_b, seed=2)
     result = register(scan_b, scan_a, **{"ransac.num_hypotheses": 5000})
