@@ -32,6 +32,9 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Optional
 
 import numpy as np
+import torch
+
+from cvsd_model import sampling
 
 from cvsd_model.registration import Registrator, RegistrationResult
 
@@ -144,20 +147,9 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     points = np.asarray(points, dtype=np.float32)
     if voxel_size <= 0 or points.shape[0] == 0:
         return points.copy()
-    keys = np.floor(points[:, :3].astype(np.float64) / voxel_size).astype(np.int64)
-    keys -= keys.min(axis=0)
-    dims = keys.max(axis=0) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2**62:
-        # One int64 per voxel is much faster to unique than rows.
-        linear = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-        _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
-    else:
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    out = np.empty((counts.shape[0], points.shape[1]), dtype=np.float32)
-    for column in range(points.shape[1]):
-        out[:, column] = np.bincount(inverse, weights=points[:, column], minlength=counts.shape[0]) / counts
-    return out
+    # float64 for the averaging: map coordinates can be far from the origin.
+    means, _ = sampling.voxel_downsample(torch.from_numpy(points.astype(np.float64)), voxel_size)
+    return means.numpy().astype(np.float32)
 
 
 def _tile_starts(low: float, high: float, size: float, stride: float) -> np.ndarray:

@@ -15,6 +15,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
+
+from cvsd_model.sampling import voxel_downsample
 
 __all__ = [
     "LABELS",
@@ -282,25 +285,10 @@ def voxel_downsample_with_intensity(cloud: np.ndarray, voxel_size: float) -> np.
     cloud = np.asarray(cloud, dtype=np.float64)
     if len(cloud) == 0:
         return np.zeros((0, cloud.shape[1] if cloud.ndim == 2 else 4), dtype=np.float32)
-    keys = np.floor(cloud[:, :3] / voxel_size).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
-        # one integer per voxel sorts far faster than unique rows
-        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    else:
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    sums = np.zeros((len(counts), cloud.shape[1]))
-    for column in range(cloud.shape[1]):
-        sums[:, column] = np.bincount(inverse, weights=cloud[:, column], minlength=len(counts))
-    return (sums / counts[:, None]).astype(np.float32)
+    means, _ = voxel_downsample(torch.from_numpy(cloud), voxel_size)
+    return means.numpy().astype(np.float32)
 
 
-# --------------------------------------------------------------------------------------------
-# procedural town
-# --------------------------------------------------------------------------------------------
 def _rect_corners(cx, cy, w, d, yaw) -> np.ndarray:
     half = np.array([[-w, -d], [w, -d], [w, d], [-w, d]]) * 0.5
     c, s = math.cos(yaw), math.sin(yaw)
