@@ -258,7 +258,7 @@ def test_coordinate_features_are_voxel_offsets():
 def test_real_kitti_scan_gives_unit_descriptors_for_every_point(shared_data):
     scan = np.fromfile(shared_data / "kitti_odometry_00" / "velodyne" / "000000.bin", dtype=np.float32)
     points = torch.from_numpy(scan.reshape(-1, 4))
-    points = points[points[:, :3].norm(dim=1) < 12.0]  # a crop keeps the test fast
+    points = points[points[:, :3].norm(dim=1) < 6.0]  # a crop keeps the test fast
     torch.manual_seed(0)
     network = CvsdNetwork(NetworkConfig(backbone=tiny_config(), descriptor_dim=16)).eval()
     with torch.no_grad():

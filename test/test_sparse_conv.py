@@ -37,6 +37,8 @@ def test_sparse_conv_equals_dense_conv3d_float64(kernel_size):
     features = torch.randn(len(grid), c_in, dtype=torch.float64)
     rulebook = build_rulebook(VoxelHashTable(grid, batch), kernel_size)
     sparse_out = conv(features, rulebook)
+    with torch.no_grad():  # the inference path writes into one buffer instead of concatenating
+        torch.testing.assert_close(conv(features, rulebook), sparse_out, rtol=0, atol=0)
 
     weight = to_dense_conv3d_weight(conv.weight.detach(), kernel_size)
     for b in range(2):

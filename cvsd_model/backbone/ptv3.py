@@ -18,19 +18,19 @@ everything else follows PTv3's published defaults (heads (2, 4, 8, 16, 32) / (4,
 patch size 1024 as in its outdoor configs, drop path 0.3, BN eps 1e-3 momentum 0.01, qkv bias,
 no attention dropout, no RPE).
 
-Deviations from Pointcept, each for a stated reason:
+Deviations from Pointcept, each for a stated reason (and one non-deviation):
 - orders are shuffled only in training mode: PTv3 also shuffles at test time, which makes the
   descriptors of one scan vary from call to call; registration should be reproducible;
-- the last, incomplete patch of a cloud attends over the cloud's last `patch_size` voxels, as
-  PTv3's padding does, but without duplicated tokens; a cloud with fewer voxels than one patch
-  is one patch of its own size (PTv3 shrinks the patch of the whole batch to the smallest
-  cloud, so one small cloud changes every other cloud's output; here clouds never interact);
+- none in the patches: the last, incomplete patch of a cloud attends over the cloud's last
+  `patch_size` voxels, which is what PTv3's padding (repeating voxels of the previous patch)
+  amounts to, and only its not yet covered voxels are computed; a cloud with fewer voxels than
+  one patch is one patch of its own size (as in PTv3's flash-attention path; its fallback path
+  shrinks the patch of the whole batch to the smallest cloud). Clouds never interact;
 - coordinates enter as the offset from the voxel centre (see voxelization.COORD_FEATURES).
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -155,22 +155,38 @@ class PTv3Config:
 
 
 @dataclass
-class PatchPartition:
-    """How one serialized order cuts a level into attention patches.
+class PatchGroup:
+    """Patches of equal size attended in one call.
 
-    windows (W, P): voxel rows of the full-size patches; for a cloud whose voxel count is not
-    a multiple of P the last window is the cloud's last P voxels, and only its positions not
-    already covered by the previous window write an output (`window_src` -> `window_dst`).
-    small (S, L), small_valid (S, L): clouds with fewer than P voxels, one (masked) patch each.
+    keys (W, L): voxel rows each patch attends over; queries (W, Q): the rows whose outputs it
+    produces (a subset of its keys); key_valid (W, L) or None: which keys are real (patches of
+    a group may be shorter than L); out_src -> out_dst: flattened (W * Q) query positions that
+    write, and the voxel rows they write to.
     """
 
-    windows: torch.Tensor
-    window_src: torch.Tensor
-    window_dst: torch.Tensor
-    small: torch.Tensor
-    small_valid: torch.Tensor
-    small_src: torch.Tensor
-    small_dst: torch.Tensor
+    keys: torch.Tensor
+    queries: torch.Tensor
+    key_valid: torch.Tensor | None
+    out_src: torch.Tensor
+    out_dst: torch.Tensor
+
+
+@dataclass
+class PatchPartition:
+    """How one serialized order cuts a level into attention patches (every voxel written once).
+
+    A cloud's sequence is cut into patches of `patch_size` voxels. If its length is not a
+    multiple, the last patch is the cloud's last `patch_size` voxels (as with PTv3's padding,
+    which repeats voxels of the previous patch), and only its voxels not covered by the previous
+    patch are queried. A cloud shorter than one patch is one patch of its own length.
+    """
+
+    groups: list[PatchGroup]
+
+
+def _group(keys, queries, key_valid, query_valid) -> PatchGroup:
+    out_src = torch.nonzero(query_valid.reshape(-1)).squeeze(1)
+    return PatchGroup(keys, queries, key_valid, out_src, queries.reshape(-1)[out_src])
 
 
 def build_partition(order: torch.Tensor, counts: torch.Tensor, patch_size: int) -> PatchPartition:
@@ -181,34 +197,40 @@ def build_partition(order: torch.Tensor, counts: torch.Tensor, patch_size: int) 
     """
     device = order.device
     p = int(patch_size)
+    last = max(order.shape[0] - 1, 0)
     starts = torch.cumsum(counts, 0) - counts
-    big = counts >= p
-    per_cloud = torch.where(big, (counts + p - 1) // p, torch.zeros_like(counts))
-    cloud = torch.repeat_interleave(torch.arange(counts.shape[0], device=device), per_cloud)
-    first_window = torch.cumsum(per_cloud, 0) - per_cloud
-    k = torch.arange(cloud.shape[0], device=device) - first_window[cloud]
-    begin = torch.minimum(k * p, counts[cloud] - p)
-    offsets = torch.arange(p, device=device)
-    windows = order[(starts[cloud] + begin)[:, None] + offsets]
-    # Position j of window k writes if it lies at or after k * p in the cloud's sequence.
-    keep = (begin[:, None] + offsets) >= (k * p)[:, None]
-    window_src = torch.nonzero(keep.reshape(-1)).squeeze(1)
-    window_dst = windows.reshape(-1)[window_src]
+    groups = []
 
-    small_clouds = torch.nonzero((~big) & (counts > 0)).squeeze(1)
-    if small_clouds.numel():
-        length = int(counts[small_clouds].max())
-        lane = torch.arange(length, device=device)
-        valid = lane[None, :] < counts[small_clouds][:, None]
-        position = (starts[small_clouds][:, None] + lane).clamp(max=order.shape[0] - 1)
-        small = order[position]
-        small_src = torch.nonzero(valid.reshape(-1)).squeeze(1)
-        small_dst = small.reshape(-1)[small_src]
-    else:
-        small = order.new_zeros(0, 1)
-        valid = torch.zeros(0, 1, dtype=torch.bool, device=device)
-        small_src = small_dst = order.new_zeros(0)
-    return PatchPartition(windows, window_src, window_dst, small, valid, small_src, small_dst)
+    # Full patches of every cloud with at least one.
+    per_cloud = counts // p
+    cloud = torch.repeat_interleave(torch.arange(counts.shape[0], device=device), per_cloud)
+    if cloud.numel():
+        k = torch.arange(cloud.shape[0], device=device) - (torch.cumsum(per_cloud, 0) - per_cloud)[cloud]
+        rows = order[(starts[cloud] + k * p)[:, None] + torch.arange(p, device=device)]
+        groups.append(_group(rows, rows, None, torch.ones_like(rows, dtype=torch.bool)))
+
+    # Tails: the last p voxels as keys, the remainder (< p voxels) as queries.
+    remainder = counts % p
+    tail_clouds = torch.nonzero((counts >= p) & (remainder > 0)).squeeze(1)
+    if tail_clouds.numel():
+        ends = starts[tail_clouds] + counts[tail_clouds]
+        keys = order[(ends - p)[:, None] + torch.arange(p, device=device)]
+        r = remainder[tail_clouds]
+        width = int(r.max())
+        lane = torch.arange(width, device=device)
+        query_valid = lane[None, :] < r[:, None]
+        queries = order[((ends - r)[:, None] + lane).clamp(max=last)]
+        groups.append(_group(keys, queries, None, query_valid))
+
+    # Clouds shorter than one patch: one patch each, padded to the longest and key-masked.
+    small = torch.nonzero((counts < p) & (counts > 0)).squeeze(1)
+    if small.numel():
+        width = int(counts[small].max())
+        lane = torch.arange(width, device=device)
+        valid = lane[None, :] < counts[small][:, None]
+        rows = order[(starts[small][:, None] + lane).clamp(max=last)]
+        groups.append(_group(rows, rows, None if bool(valid.all()) else valid, valid))
+    return PatchPartition(groups)
 
 
 @dataclass
@@ -302,28 +324,31 @@ class SerializedAttention(nn.Module):
         self.proj = nn.Linear(channels, channels)
         self.proj_drop = nn.Dropout(proj_drop)
 
-    def _attend(self, qkv: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """qkv (V, 3C), rows (W, L) -> attention output (W * L, C) in row-major patch order."""
-        w, length = rows.shape
-        heads, dim = self.num_heads, self.channels // self.num_heads
-        q, k, v = qkv.index_select(0, rows.reshape(-1)).reshape(w, length, 3, heads, dim).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
+    def _attend(self, qkv: torch.Tensor, group: PatchGroup) -> torch.Tensor:
+        """Attention output (W * Q, C) of a patch group, in row-major (patch, query) order."""
+        w, length = group.keys.shape
+        queries = group.queries.shape[1]
+        heads, dim, c = self.num_heads, self.channels // self.num_heads, self.channels
+        kv = qkv.index_select(0, group.keys.reshape(-1)).view(w, length, 3, heads, dim)
+        if group.queries is group.keys:
+            q = kv[:, :, 0]
+        else:
+            q = qkv[:, :c].index_select(0, group.queries.reshape(-1)).view(w, queries, heads, dim)
+        # (W, L, H, D) views transposed to (W, H, L, D): SDPA reads the strides, no copies.
+        mask = None if group.key_valid is None else group.key_valid[:, None, None, :]
+        out = F.scaled_dot_product_attention(q.transpose(1, 2), kv[:, :, 1].transpose(1, 2),
+                                             kv[:, :, 2].transpose(1, 2), attn_mask=mask,
                                              dropout_p=self.attn_drop if self.training else 0.0)
-        return out.transpose(1, 2).reshape(w * length, self.channels)
+        return out.transpose(1, 2).reshape(w * queries, c)
 
     def forward(self, x: torch.Tensor, partition: PatchPartition) -> torch.Tensor:
         qkv = self.qkv(x)
-        out = x.new_empty(x.shape[0], self.channels)
-        if partition.windows.numel():
-            y = self._attend(qkv, partition.windows, None)
-            out.index_copy_(0, partition.window_dst, y.index_select(0, partition.window_src))
-        if partition.small.numel():
-            valid = partition.small_valid
-            # Keys outside a small cloud are masked out, so padding never reaches the output;
-            # one cloud alone needs no mask at all.
-            mask = None if bool(valid.all()) else valid[:, None, None, :]
-            y = self._attend(qkv, partition.small, mask)
-            out.index_copy_(0, partition.small_dst, y.index_select(0, partition.small_src))
+        out = None
+        for group in partition.groups:
+            y = self._attend(qkv, group)
+            if out is None:  # the attention's dtype (lower than x's under autocast)
+                out = y.new_empty(x.shape[0], self.channels)
+            out.index_copy_(0, group.out_dst, y.index_select(0, group.out_src))
         return self.proj_drop(self.proj(out))
 
 

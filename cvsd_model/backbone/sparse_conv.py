@@ -35,10 +35,14 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-#: Coordinates (after the margin) must stay below this: 16 bits per axis in a packed key.
+#: 16 bits per axis in a packed key.
 _COORD_LIMIT = 1 << 16
-#: Kernels up to 2 * _MARGIN + 1 wide; coordinates are checked to leave room for the offsets.
+#: Kernels up to 2 * _MARGIN + 1 wide. Coordinates are stored shifted by _MARGIN, and a shifted
+#: coordinate plus an offset must stay inside its 16-bit field (else it would carry into the
+#: next field and alias another voxel's key): hence the largest coordinate below.
 _MARGIN = 4
+#: Largest voxel coordinate per axis (6.5 km of extent at 0.1 m voxels).
+MAX_GRID_COORDINATE = _COORD_LIMIT - 2 * _MARGIN - 1
 #: Spatial hash primes (Teschner et al., 2003). Coordinates < 2**16 keep every product
 #: below 2**45, so no int64 overflow happens anywhere.
 _PRIMES = (73856093, 19349663, 83492791, 49979687)
@@ -56,9 +60,9 @@ def kernel_offsets(kernel_size: int, device: torch.device | str | None = None) -
 def _check_coordinates(grid: torch.Tensor, batch: torch.Tensor) -> None:
     if grid.numel() == 0:
         return
-    if int(grid.min()) < 0 or int(grid.max()) >= _COORD_LIMIT - _MARGIN:
+    if int(grid.min()) < 0 or int(grid.max()) > MAX_GRID_COORDINATE:
         raise ValueError(
-            f"voxel coordinates must lie in [0, {_COORD_LIMIT - _MARGIN}) per axis: shift the "
+            f"voxel coordinates must lie in [0, {MAX_GRID_COORDINATE}] per axis: shift the "
             "grid to start at 0 (very large clouds need a larger voxel size)"
         )
     if int(batch.min()) < 0 or int(batch.max()) >= (1 << 15):
@@ -120,10 +124,10 @@ class VoxelHashTable:
         """Row of each query voxel (Q, 3) in clouds (Q,), or V where absent."""
         grid = grid.to(torch.int64)
         batch = batch.to(torch.int64)
-        inside = ((grid >= 0) & (grid < _COORD_LIMIT - 2 * _MARGIN)).all(dim=1) & (batch >= 0)
+        inside = ((grid >= 0) & (grid <= MAX_GRID_COORDINATE)).all(dim=1) & (batch >= 0)
         # Queries outside the packable range cannot be present: clamp them for hashing and give
         # them a key that no voxel has.
-        axes = [(grid[:, i].clamp(0, _COORD_LIMIT - 2 * _MARGIN - 1) + _MARGIN).contiguous()
+        axes = [(grid[:, i].clamp(0, MAX_GRID_COORDINATE) + _MARGIN).contiguous()
                 for i in range(3)]
         batch = batch.clamp(min=0)
         home = self._hash(*axes, batch * _PRIMES[3])
@@ -257,13 +261,24 @@ class SubmanifoldConv3d(nn.Module):
             if hi == lo:
                 continue
             gathered = features.index_select(0, rulebook.in_index[lo:hi])
-            parts = [gathered[splits[k] - lo:splits[k + 1] - lo] @ self.weight[k]
-                     for k in range(first, o) if splits[k + 1] > splits[k]]
-            contribution = parts[0] if len(parts) == 1 else torch.cat(parts)
+            if torch.is_grad_enabled() and (features.requires_grad or self.weight.requires_grad):
+                parts = [gathered[splits[k] - lo:splits[k + 1] - lo] @ self.weight[k]
+                         for k in range(first, o) if splits[k + 1] > splits[k]]
+                contribution = parts[0] if len(parts) == 1 else torch.cat(parts)
+            else:
+                # Without autograd the products go straight into one buffer (no concatenation).
+                # out= bypasses autocast, so operands take out's dtype (bfloat16 under autocast).
+                gathered = gathered.to(out.dtype)
+                weight = self.weight.to(out.dtype)
+                contribution = out.new_empty(hi - lo, self.out_channels)
+                for k in range(first, o):
+                    if splits[k + 1] > splits[k]:
+                        torch.mm(gathered[splits[k] - lo:splits[k + 1] - lo], weight[k],
+                                 out=contribution[splits[k] - lo:splits[k + 1] - lo])
             # In place is safe under autograd: no earlier op saved `out` for its backward.
             out.index_add_(0, rulebook.out_index[lo:hi], contribution)
         if self.bias is not None:
-            out = out + self.bias
+            out.add_(self.bias)  # in place, like the index_add: nothing saved `out` for backward
         return out
 
     def extra_repr(self) -> str:

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import torch
 
+from cvsd_model.backbone.sparse_conv import MAX_GRID_COORDINATE
+
 #: How raw intensity becomes a [0, 1] input channel.
 #: - "auto": per cloud, from the largest value: <= 1 is taken as already in [0, 1] (KITTI
 #:   reflectance), <= 255 as 8-bit (Velodyne / Ouster / nuScenes), <= 65535 as 16-bit, beyond
@@ -111,10 +113,10 @@ def voxelize(xyz: torch.Tensor, features: torch.Tensor, voxel_size: float,
     # voxels come out in that order (the hash table and serialization do not rely on it, but
     # a canonical order makes outputs independent of the input point order).
     extent = int(grid.max()) + 1 if num else 1
-    if extent >= (1 << 16):
+    if extent > MAX_GRID_COORDINATE + 1:
         raise ValueError(
-            f"the cloud spans {extent} voxels of {voxel_size} m along one axis; at most 65535 are "
-            "supported (crop far points or use a larger voxel size)"
+            f"the cloud spans {extent} voxels of {voxel_size} m along one axis; at most "
+            f"{MAX_GRID_COORDINATE + 1} are supported (crop far points or use a larger voxel size)"
         )
     key = ((batch * (1 << 16) + grid[:, 0]) * (1 << 16) + grid[:, 1]) * (1 << 16) + grid[:, 2]
     unique_keys, point_to_voxel, counts = torch.unique(key, sorted=True, return_inverse=True,

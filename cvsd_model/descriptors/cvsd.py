@@ -16,8 +16,8 @@ s_k = ReLU(C_k) * w_k and runs the same RANSAC + LGR recipe as every backend.
 
 Configuration (config.cvsd): checkpoint (required), voxel_size (must equal the checkpoint's),
 intensity_rule ("checkpoint" keeps the rule the network was trained with; "auto", "scale",
-"zero" override it, see cvsd_model.backbone.voxelization) and intensity_scale (for "scale").
-The network runs on config.device.
+"zero" override it, see cvsd_model.backbone.voxelization), intensity_scale (for "scale") and
+precision (see PRECISIONS). The network runs on config.device.
 """
 from __future__ import annotations
 
@@ -25,10 +25,37 @@ import dataclasses
 import math
 
 import torch
+import torch.nn.functional as F
 
 from cvsd_model.backbone.voxelization import INTENSITY_RULES
 from cvsd_model.checkpoint import load_checkpoint
 from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, register_backend
+
+#: float32: exact reference arithmetic. bfloat16: torch.autocast (matmuls, convolutions and
+#: attention in bfloat16, norms and reductions in float32); ~1.8x faster on CPUs with AMX or
+#: AVX512-BF16 and on recent GPUs, descriptors within cosine ~0.996 of float32; slow on CPUs
+#: without bfloat16 instructions. auto: bfloat16 where the device has fast bfloat16, else float32.
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def fast_bfloat16(device: torch.device) -> bool:
+    """Whether `device` runs bfloat16 matmuls natively (CUDA with bf16, CPU with AVX512-BF16/AMX)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type == "cpu":
+        try:
+            return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            return False
+    return False
+
+
+def resolve_precision(name: str, device: torch.device) -> str:
+    if name not in PRECISIONS:
+        raise ValueError(f"cvsd.precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
+    if name == "auto":
+        return "bfloat16" if fast_bfloat16(device) else "float32"
+    return name
 
 NO_CHECKPOINT_HELP = (
     "the cvsd backend needs a checkpoint: set cvsd.checkpoint (or `cvsd-register --checkpoint DIR`) "
@@ -66,6 +93,7 @@ class CvsdBackend(DescriptorBackend):
                 f"cvsd.voxel_size is {cvsd.voxel_size} m but the checkpoint {self.checkpoint.path} was built "
                 f"for {trained_voxel} m voxels; set cvsd.voxel_size to {trained_voxel}"
             )
+        self.precision = resolve_precision(getattr(cvsd, "precision", "auto"), self.device)
         rule = getattr(cvsd, "intensity_rule", "checkpoint")
         if rule != "checkpoint":
             if rule not in INTENSITY_RULES:
@@ -79,10 +107,19 @@ class CvsdBackend(DescriptorBackend):
     def trained(self) -> bool:
         return self.checkpoint.trained
 
+    def encode(self, points: torch.Tensor):
+        """The network's NetworkOutput for one (N, 4) cloud, descriptors as float32 unit vectors."""
+        pts = points[:, :4].to(self.device, torch.float32)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+            out = self.network(pts)
+        # Under bfloat16 the descriptors come out in bfloat16: back to float32 and renormalised,
+        # so that everything downstream (matching, RANSAC, LGR) is float32 as with every backend.
+        out.descriptors = F.normalize(out.descriptors.float(), dim=1)
+        return out
+
     def describe(self, points: torch.Tensor) -> Descriptors:
         with torch.inference_mode():
-            pts = points[:, :4].to(self.device, torch.float32)
-            out = self.network(pts)
+            out = self.encode(points)
             centroids = out.voxels.centroid
             descriptors = out.descriptors
             count = min(self.num_superpoints, centroids.shape[0])

@@ -1,0 +1,16 @@
+"""Data utilities: augmentations for training and benchmark variants (sparse / dropout scans)."""
+from cvsd_model.data.augment import (
+    beam_ids_from_elevation,
+    elevation_deg,
+    keep_every_nth_beam,
+    point_dropout,
+    random_point_dropout,
+)
+
+__all__ = [
+    "beam_ids_from_elevation",
+    "elevation_deg",
+    "keep_every_nth_beam",
+    "point_dropout",
+    "random_point_dropout",
+]
