@@ -31,10 +31,11 @@ lgr:
 
 confidence:
   # confidence = sigmoid((n_inliers - inlier_midpoint) / inlier_scale) where n_inliers counts the
-  # correspondences within delta_lgr after LGR. Chance alignments of wrong hypotheses gather only
-  # a handful of such inliers; constants calibrated on the bench/registration.py cases.
-  inlier_midpoint: 12.0
-  inlier_scale: 3.0
+  # dense correspondences within delta_lgr after LGR. Measured by bench/registration.py (real
+  # pairs, docs/benchmarks.md): successes had >= 66 such inliers, unrelated scans <= 11, near-miss
+  # failures 22 and 58. 30 / 5 puts confidence 0.5 at 30 inliers and 0.9 at 41.
+  inlier_midpoint: 30.0
+  inlier_scale: 5.0
 
 fpfh:
   voxel_size: 0.3         # [m] downsampling before normals / FPFH
