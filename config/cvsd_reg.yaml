@@ -47,4 +47,10 @@ fpfh:
 
 cvsd:
   checkpoint: ""          # directory (or .safetensors) written by cvsd-model; required by the cvsd backend
-  voxel_size: 0.1         # [m] student voxelisation (paper Table A1)
+  voxel_size: 0.1         # [m] student voxelisation (paper Table A1); must equal the checkpoint's
+  # Intensity scales differ by sensor (KITTI 0-1, Ouster/Velodyne 0-255, the Livox sample all 0).
+  # checkpoint: the rule the network was trained with | auto: per cloud by its maximum
+  # (<= 1 kept, <= 255 divided by 255, <= 65535 by 65535) | scale: divide by intensity_scale | zero
+  intensity_rule: checkpoint
+  intensity_scale: 255.0
+  precision: auto         # auto (bfloat16 where the device runs it fast, else float32) | float32 | bfloat16

@@ -64,6 +64,9 @@ class FpfhConfig:
 class CvsdConfig:
     checkpoint: str
     voxel_size: float
+    intensity_rule: str
+    intensity_scale: float
+    precision: str
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,11 @@ class RegistrationConfig:
             (self.fpfh.normal_radius > 0 and self.fpfh.feature_radius > 0, "fpfh radii must be > 0"),
             (self.fpfh.max_range >= 0, "fpfh.max_range must be >= 0 (0 disables)"),
             (self.cvsd.voxel_size > 0, "cvsd.voxel_size must be > 0"),
+            (self.cvsd.intensity_rule in ("checkpoint", "auto", "scale", "zero"),
+             f"cvsd.intensity_rule must be checkpoint, auto, scale or zero, got {self.cvsd.intensity_rule!r}"),
+            (self.cvsd.intensity_scale > 0, "cvsd.intensity_scale must be > 0"),
+            (self.cvsd.precision in ("auto", "float32", "bfloat16"),
+             f"cvsd.precision must be auto, float32 or bfloat16, got {self.cvsd.precision!r}"),
             (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
              f"device must be auto, cpu or cuda[:N], got {self.device!r}"),
         ]

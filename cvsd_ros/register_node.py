@@ -160,6 +160,12 @@ RECIPE_PARAMETERS: dict[str, ParamSpec] = {
     "fpfh.feature_max_nn": ParamSpec(int, "FPFH backend: neighbours for features.", (1, 10**5)),
     "fpfh.max_range": ParamSpec(float, "FPFH backend: drop points farther than this [m]; 0 keeps all.", (0.0, 1e6)),
     "cvsd.voxel_size": ParamSpec(float, "cvsd backend: student voxel edge [m].", (1e-3, 100.0)),
+    "cvsd.intensity_rule": ParamSpec(str, "cvsd backend: intensity normalisation (checkpoint: as trained; "
+                                          "auto: by the cloud's maximum; scale; zero).",
+                                     choices=("checkpoint", "auto", "scale", "zero")),
+    "cvsd.intensity_scale": ParamSpec(float, "cvsd backend: divisor of the 'scale' intensity rule.", (1e-6, 1e9)),
+    "cvsd.precision": ParamSpec(str, "cvsd backend: auto, float32 or bfloat16.",
+                                choices=("auto", "float32", "bfloat16")),
 }
 
 

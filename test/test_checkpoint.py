@@ -1,7 +1,6 @@
 """Checkpoints (safetensors + JSON), `cvsd-model`, and the cvsd descriptor backend."""
 import json
 import shutil
-from types import SimpleNamespace
 
 import pytest
 import torch
@@ -17,6 +16,7 @@ from cvsd_model.checkpoint import (
     save_checkpoint,
 )
 from cvsd_model.cli.model import main as cvsd_model_main
+from cvsd_model.config import load_config
 from cvsd_model.descriptors.base import make_backend
 from cvsd_model.descriptors.cvsd import fast_bfloat16
 from cvsd_model.network import CvsdNetwork, NetworkConfig
@@ -184,11 +184,8 @@ def test_cli_errors_are_one_line_and_exit_2(tmp_path, capsys):
 
 def backend_config(checkpoint: str, voxel_size: float = 0.1, num_superpoints: int = 64, **cvsd):
     cvsd.setdefault("precision", "float32")  # exact comparisons below; bfloat16 has its own test
-    return SimpleNamespace(
-        device="cpu",
-        matching=SimpleNamespace(num_superpoints=num_superpoints),
-        cvsd=SimpleNamespace(checkpoint=checkpoint, voxel_size=voxel_size, **cvsd),
-    )
+    return load_config(device="cpu", matching={"num_superpoints": num_superpoints},
+                       cvsd={"checkpoint": checkpoint, "voxel_size": voxel_size, **cvsd})
 
 
 def test_backend_without_checkpoint_says_how_to_get_one():
@@ -239,7 +236,6 @@ def test_backend_intensity_rule_override(checkpoint_dir):
 
 
 def test_registrator_runs_the_shared_recipe_with_the_cvsd_backend(checkpoint_dir):
-    from cvsd_model.config import load_config
     from cvsd_model.registration import Registrator
 
     path, _ = checkpoint_dir

@@ -93,15 +93,15 @@ class CvsdBackend(DescriptorBackend):
                 f"cvsd.voxel_size is {cvsd.voxel_size} m but the checkpoint {self.checkpoint.path} was built "
                 f"for {trained_voxel} m voxels; set cvsd.voxel_size to {trained_voxel}"
             )
-        self.precision = resolve_precision(getattr(cvsd, "precision", "auto"), self.device)
-        rule = getattr(cvsd, "intensity_rule", "checkpoint")
+        self.precision = resolve_precision(cvsd.precision, self.device)
+        rule = cvsd.intensity_rule
         if rule != "checkpoint":
             if rule not in INTENSITY_RULES:
                 raise ValueError(f"cvsd.intensity_rule must be checkpoint or one of {', '.join(INTENSITY_RULES)}, "
                                  f"got {rule!r}")
             # The input rule changes no weight: swap it on the loaded network's config.
             backbone.config = dataclasses.replace(backbone.config, intensity_rule=rule,
-                                                  intensity_scale=float(getattr(cvsd, "intensity_scale", 255.0)))
+                                                  intensity_scale=cvsd.intensity_scale)
 
     @property
     def trained(self) -> bool:
