@@ -35,6 +35,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from cvsd_model.eval.report import write_markdown_section  # noqa: E402
+
 SCANS = {
     "kitti": ("kitti_odometry_00/velodyne/000000.bin", "KITTI 00/000000 (HDL-64E)"),
     "nuscenes": ("nuscenes_sample/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin",
@@ -291,23 +293,6 @@ def targets(encode: list[dict], registration: list[dict]) -> list[str]:
     return out
 
 
-def write_markdown_section(path: Path, body: str) -> None:
-    start, end = "<!-- backbone:start -->", "<!-- backbone:end -->"
-    block = f"{start}\n{body}\n{end}"
-    if path.is_file():
-        text = path.read_text()
-        if start in text and end in text:
-            head, rest = text.split(start, 1)
-            _, tail = rest.split(end, 1)
-            text = head + block + tail
-        else:
-            text = text.rstrip("\n") + "\n\n## Backbone\n\n" + block + "\n"
-    else:
-        text = "# Benchmarks\n\n## Backbone\n\n" + block + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -407,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(text)
     if not args.no_write:
-        write_markdown_section(args.out, text)
+        write_markdown_section(args.out, "backbone", "Backbone", text)
         print(f"\nwrote the Backbone section of {args.out}")
     return 0
 

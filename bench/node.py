@@ -43,6 +43,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from cvsd_model.eval.report import write_markdown_section  # noqa: E402
+
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
 
@@ -346,23 +348,6 @@ def markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
-def write_markdown_section(path: Path, body: str) -> None:
-    start, end = "<!-- node:start -->", "<!-- node:end -->"
-    block = f"{start}\n{body}\n{end}"
-    if path.is_file():
-        text = path.read_text()
-        if start in text and end in text:
-            head, rest = text.split(start, 1)
-            _, tail = rest.split(end, 1)
-            text = head + block + tail
-        else:
-            text = text.rstrip("\n") + "\n\n## Node\n\n" + block + "\n"
-    else:
-        text = "# Benchmarks\n\n## Node\n\n" + block + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -392,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.from_json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(report, indent=1) + "\n")
-        write_markdown_section(args.out, text)
+        write_markdown_section(args.out, "node", "Node", text)
         print(f"\nwrote the Node section of {args.out} and {args.json}")
     return 0 if report.get("node_exit_code") == 0 else 1
 

@@ -57,6 +57,7 @@ from cvsd_model.data.augment import beam_ids_from_elevation, random_point_dropou
 from cvsd_model.eval.metrics import auroc, finite_median, registration_errors, success_flags  # noqa: E402
 from cvsd_model.geometry import SUCCESS_THRESHOLDS, invert_transform, rotation_about_axis, transform_points  # noqa: E402
 from cvsd_model.io import load_kitti_pairs, load_reference_pairs, read_points  # noqa: E402
+from cvsd_model.eval.report import write_markdown_section  # noqa: E402
 
 METHODS = ("ours", "ours_alt", "open3d", "kiss")   # every key a report knows; a run picks some
 METHOD_LABELS = {
@@ -688,23 +689,6 @@ def render_markdown(rows, stats, conf, targets, meta) -> str:
     return "\n".join(lines)
 
 
-def write_markdown_section(path: Path, body: str):
-    start, end = "<!-- registration:start -->", "<!-- registration:end -->"
-    block = f"{start}\n{body}\n{end}"
-    if path.is_file():
-        text = path.read_text()
-        if start in text and end in text:
-            head, rest = text.split(start, 1)
-            _, tail = rest.split(end, 1)
-            text = head + block + tail
-        else:
-            text = text.rstrip("\n") + "\n\n## Registration\n\n" + block + "\n"
-    else:
-        text = "# Benchmarks\n\n## Registration\n\n" + block + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-
-
 def plot(rows, stats, conf, path: Path):
     import matplotlib
     matplotlib.use("Agg")
@@ -899,7 +883,7 @@ def main(argv=None):
     if "ours_alt" in conf:
         meta["alt_targets"] = check_targets(stats, conf, rows, me="ours_alt")
     body = render_markdown(rows, stats, conf, targets, meta)
-    write_markdown_section(out, body)
+    write_markdown_section(out, "registration", "Registration", body)
     plot(rows, stats, conf, figure)
     print(body)
     print(f"\nwrote {rel(out)}, {rel(csv_path)}, {rel(figure)}")
