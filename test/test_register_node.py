@@ -532,3 +532,30 @@ def test_dds_round_trip_with_the_node_process(context, town, tmp_path):
             output, _ = process.communicate()
     assert process.returncode == 0, output
     assert "map ready" in output
+
+
+def test_cvsd_backend_is_selectable(context, town, tmp_path):
+    """The learned backend runs inside the node (an untrained checkpoint: no pose accuracy is
+    expected, only that backend and checkpoint parameters reach the registrator); a missing
+    checkpoint is refused with a clear message."""
+    from cvsd_model.cli.model import main as cvsd_model_main
+    from test_checkpoint import TINY_SETS
+
+    checkpoint = tmp_path / "untrained"
+    assert cvsd_model_main(["init", str(checkpoint)] + [a for s in TINY_SETS for a in ("--set", s)]) == 0
+    node = build_node(context, FAST_PARAMS + [Parameter("backend", value="cvsd"),
+                                              Parameter("checkpoint", value=str(checkpoint)),
+                                              Parameter("min_confidence", value=0.0)])
+    recorder = Recorder(node)
+    try:
+        assert node.relocalizer.registrator.config.backend == "cvsd"
+        node.on_map(array_to_cloud(town, "map"))
+        assert node.relocalizer.wait_idle(120) and node.relocalizer.map is not None
+        node.on_query(array_to_cloud(crop_query(town, yaw_transform(2.0, -3.0, 1.8, 1.1)), "velodyne"))
+        assert node.relocalizer.wait_idle(120)
+        assert len(recorder.confidences) == 1 and 0.0 <= recorder.confidences[0] <= 1.0
+    finally:
+        node.destroy_node()
+    with pytest.raises(RegisterNodeError, match="no checkpoint at"):
+        build_node(context, FAST_PARAMS + [Parameter("backend", value="cvsd"),
+                                           Parameter("checkpoint", value=str(tmp_path / "missing"))])
