@@ -88,10 +88,4 @@ def make_backend(name: str, config: Any) -> DescriptorBackend:
 def _import_builtin_backends() -> None:
     # Imported lazily so that `cvsd_model.descriptors` does not pull in Open3D / the network
     # until a backend is actually used.
-    from cvsd_model.descriptors import fpfh  # noqa: F401
-
-    try:
-        from cvsd_model.descriptors import cvsd  # noqa: F401
-    except ImportError as exc:  # the learned backend lands with the PTv3 backbone
-        if "cvsd_model.descriptors.cvsd" not in str(exc) and "cvsd" not in getattr(exc, "name", ""):
-            raise
+    from cvsd_model.descriptors import cvsd, fpfh  # noqa: F401
