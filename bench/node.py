@@ -339,13 +339,25 @@ def markdown(report: dict) -> str:
         " between two diagnostics samples) because its callback only converts the cloud and replaces the"
         " one waiting query. At most one query waits, so no query waits longer than one registration"
         " (the one running when it arrived): there is no backlog, and the wait does not grow over the"
-        " run; memory stays flat. Latency itself follows the registration time, which varies with the"
+        f" run. {memory_reading(s, report['duration_s'])} Latency itself follows the registration time, which varies with the"
         f" load of the machine (load average {report['load_average'][0]:.1f} -> {report['load_average'][1]:.1f}"
         f" on {os.cpu_count()} CPU threads shared with other jobs). `min_confidence` was 0 here so that every registration"
         f" publishes; {s['confident_fraction'] * 100:.0f}% of the stream's registrations had confidence"
         " >= 0.9 (the default threshold).",
     ]
     return "\n".join(lines)
+
+
+def memory_reading(s: dict, duration_s: float) -> str:
+    """One sentence on memory, judged from the numbers rather than asserted: 'flat' only when the
+    fitted growth over the whole stream stays under 10 % of the starting RSS."""
+    minutes = duration_s / 60.0
+    growth = s["rss_slope_mb_per_min"] * minutes
+    if abs(growth) < 0.1 * s["rss_mb_start"]:
+        return (f"Memory is flat within allocator noise: the fitted trend adds {growth:+.0f} MB over the"
+                f" run, under 10 % of the {s['rss_mb_start']:.0f} MB at its start.")
+    return (f"Memory is NOT flat: the fitted trend adds {growth:+.0f} MB over the run"
+            f" ({s['rss_slope_mb_per_min']:+.1f} MB/min).")
 
 
 def main(argv: list[str] | None = None) -> int:
