@@ -150,7 +150,8 @@ def read_pointclouds(path: str | Path, topic: str) -> Iterator[tuple[int, str, n
         reader.close()
 
 
-def _pose_to_matrix(pose) -> np.ndarray:
+def pose_to_matrix(pose) -> np.ndarray:
+    """geometry_msgs Pose (rclpy or rosbags) -> 4x4; a non-finite or zero quaternion is a BagError."""
     from scipy.spatial.transform import Rotation
 
     q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w])
@@ -171,7 +172,7 @@ def read_poses(path: str | Path, topic: str) -> Iterator[tuple[int, str, np.ndar
         for connection, _, raw in reader.messages(connections):
             msg = _deserialize(raw, connection.msgtype)
             pose = msg.pose if connection.msgtype == POSE_STAMPED else msg.pose.pose
-            yield stamp_to_ns(msg.header.stamp), msg.header.frame_id, _pose_to_matrix(pose)
+            yield stamp_to_ns(msg.header.stamp), msg.header.frame_id, pose_to_matrix(pose)
     finally:
         reader.close()
 

@@ -35,33 +35,16 @@ from typing import Any
 
 import numpy as np
 
+from cvsd_model.geometry import relative_errors
+from cvsd_ros.bag import pose_to_matrix
+from cvsd_ros.pointcloud2 import stamp_to_ns
+
 DEMO_NODE = "register_node"
-
-
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def _stamp_text(ns: int) -> str:
     sec, nanosec = divmod(int(ns), 1_000_000_000)
     return f"{sec}.{nanosec:09d}"
-
-
-def _pose_matrix(pose) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    T = np.eye(4)
-    q = pose.orientation
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
-    return T
-
-
-def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    """(translation error m, rotation error deg) of an estimated pose against ground truth."""
-    translation = float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))
-    cos = (np.trace(T_est[:3, :3].T @ T_true[:3, :3]) - 1.0) / 2.0
-    return translation, math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
 
 
 def _yaw_deg(T: np.ndarray) -> float:
@@ -97,11 +80,11 @@ class DemoListener:
 
     def _on_pose(self, msg) -> None:
         with self.lock:
-            self.poses[_stamp_ns(msg.header.stamp)] = _pose_matrix(msg.pose)
+            self.poses[stamp_to_ns(msg.header.stamp)] = pose_to_matrix(msg.pose)
 
     def _on_truth(self, msg) -> None:
         with self.lock:
-            self.ground_truth[_stamp_ns(msg.header.stamp)] = _pose_matrix(msg.pose)
+            self.ground_truth[stamp_to_ns(msg.header.stamp)] = pose_to_matrix(msg.pose)
 
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
@@ -280,7 +263,7 @@ def _report(listener: DemoListener, *, died: bool, returncode: int | None, failu
             print(f"{_stamp_text(stamp):>20} {'-':>9} {'-':>9} {'-':>9} {'-':>8} {'-':>9} {confidence:>10}  "
                   f"no pose ({why})")
             continue
-        error = pose_error(T, truth[stamp]) if stamp in truth else None
+        error = relative_errors(T, truth[stamp]) if stamp in truth else None
         if error:
             errors.append(error)
         err_m, err_deg = (f"{error[0]:.3f}", f"{error[1]:.2f}") if error else ("?", "?")
