@@ -62,7 +62,7 @@ from cvsd_model.eval.report import write_markdown_section  # noqa: E402
 METHODS = ("ours", "ours_alt", "open3d", "kiss")   # every key a report knows; a run picks some
 METHOD_LABELS = {
     "ours": "CVSD-Reg (this project, fpfh backend)",
-    "ours_alt": "CVSD-Reg with --alt-set overrides (not the default)",
+    "ours_alt": "CVSD-Reg with --alt-set overrides (not the default)",  # renamed by --alt-config
     "open3d": "Open3D FPFH + RANSAC",
     "kiss": "KISS-Matcher 1.0.2",
 }
@@ -154,7 +154,10 @@ def sensor_of(data: Path, path: Path):
 
 
 def build_cases(data: Path, offsets_per_pair: int, variants, seed: int, quick: bool,
-                negatives: bool) -> list[Case]:
+                negatives: bool, first_offset: int = 0) -> list[Case]:
+    """Positive cases: each reference pair under offsets first_offset .. first_offset +
+    offsets_per_pair - 1 (offset k of a pair is the same in every run, so a run with
+    first_offset = 2 uses offsets no run with the default 0 / 2 ever saw)."""
     pairs = load_reference_pairs(data)
     kitti = {(p.target_frame, p.source_frame): p for p in
              load_kitti_pairs(data / "kitti_odometry_00" / "pairs_velodyne_frame.txt")
@@ -172,7 +175,7 @@ def build_cases(data: Path, offsets_per_pair: int, variants, seed: int, quick: b
                 raise RuntimeError(f"{pair.name}: pairs_velodyne_frame.txt frames do not match")
             T_ref = k.T_tgt_src
         group = "loose" if pair.name.startswith(LOOSE_PREFIXES) else "precise"
-        for k_off in range(offsets_per_pair):
+        for k_off in range(first_offset, first_offset + offsets_per_pair):
             offset = random_offset(np.random.default_rng([seed, _key(pair.name), k_off]))
             for variant in variants:
                 if variant == "sparse" and (sensor_of(data, src)[0] is None or sensor_of(data, tgt)[0] is None):
@@ -659,7 +662,7 @@ def render_markdown(rows, stats, conf, targets, meta) -> str:
     if "ours_alt" in conf:
         c = conf["ours_alt"]
         lines.append("")
-        lines.append(f"With the `--alt-set` overrides ({meta.get('alt', '')}): AUROC {_fmt(c['auroc'])} "
+        lines.append(f"{METHOD_LABELS['ours_alt']} ({meta.get('alt', '')}): AUROC {_fmt(c['auroc'])} "
                      f"({c['n_success']} successes, {c['n_failure']} failures); LGR inliers, successes "
                      f"{_quantiles(c['inliers_success'])}; failures {_quantiles(c['inliers_failure'])}.")
         alt_fails = [r for r in rows if r["method"] == "ours_alt" and r["group"] != "negative"
@@ -681,7 +684,7 @@ def render_markdown(rows, stats, conf, targets, meta) -> str:
         lines.append(f"- {text}: {mark} ({detail})")
     if meta.get("alt_targets"):
         lines.append("")
-        lines.append(f"The same targets with the `--alt-set` overrides ({meta.get('alt', '')}), same run:")
+        lines.append(f"The same targets for {METHOD_LABELS['ours_alt']} ({meta.get('alt', '')}), same run:")
         lines.append("")
         for text, ok, detail in meta["alt_targets"]:
             mark = "n/a" if ok is None else ("met" if ok else "**missed**")
@@ -742,7 +745,8 @@ def cases_text(cases: list[Case], args) -> str:
     n_neg = sum(1 for c in cases if c.group == "negative")
     pairs = sorted({c.pair for c in cases if c.group != "negative"})
     return (f"Cases: {len(pairs)} pairs of `reference_pairs.json` x {args.offsets_per_pair if not args.quick else 1} "
-            f"seeded random offsets (seed {args.seed}; yaw uniform in +-180 deg, horizontal translation "
+            f"seeded random offsets (indices {getattr(args, 'first_offset', 0)}-"
+            f"{getattr(args, 'first_offset', 0) + (args.offsets_per_pair if not args.quick else 1) - 1}, seed {args.seed}; yaw uniform in +-180 deg, horizontal translation "
             f"uniform in 0-10 m, applied to the source) x variants {', '.join(args.variants)} = {n_pos} positive "
             f"cases, plus {n_neg} negative cases (unrelated scans of different datasets, all variants). "
             f"`sparse` keeps every {SPARSE_EVERY}th beam of both clouds (beam ids from the elevation angle, "
@@ -774,7 +778,8 @@ def describe_run(args, command: str) -> dict:
                      f"{open3d.__version__}, kiss-matcher {kiss_version}."),
         "offsets_per_pair": args.offsets_per_pair, "variants": args.variants, "methods": args.methods,
         "seed": args.seed, "quick": args.quick, "no_negatives": args.no_negatives,
-        "overrides": args.overrides, "alt_overrides": args.alt_overrides,
+        "overrides": args.overrides, "alt_overrides": args.alt_overrides, "alt_label": args.alt_label,
+        "first_offset": args.first_offset,
     }
 
 
@@ -800,6 +805,14 @@ def main(argv=None):
     parser.add_argument("--alt-set", dest="alt_items", action="append", default=[], metavar="KEY=VALUE",
                         help="also run a second instance of this project (method ours_alt) with these "
                              "overrides, interleaved with the others (a config suggestion, same load)")
+    parser.add_argument("--alt-config", type=Path, default=None, metavar="FILE",
+                        help="also run this project (method ours_alt) with the keys of this partial "
+                             "config YAML, e.g. config/fpfh_recipe.yaml (--alt-set items win over it)")
+    parser.add_argument("--first-offset", type=int, default=0,
+                        help="index of the first seeded offset per pair (2 with --offsets-per-pair 4: "
+                             "offsets that the default run never uses, a held-out set)")
+    parser.add_argument("--section", default="registration",
+                        help="key of the section of --out that this run rewrites")
     parser.add_argument("--resume", action="store_true", help="reuse the rows already in --csv")
     parser.add_argument("--from-csv", type=Path, default=None, help="only re-report an existing CSV")
     args = parser.parse_args(argv)
@@ -807,6 +820,13 @@ def main(argv=None):
     args.methods = [m for m in args.methods.split(",") if m]
     args.overrides = parse_overrides(args.set_items)
     args.alt_overrides = parse_overrides(args.alt_items)
+    args.alt_label = None
+    if args.alt_config is not None:
+        import yaml
+        from cvsd_model.config import flatten
+        partial = yaml.safe_load(args.alt_config.read_text()) or {}
+        args.alt_overrides = {**flatten(partial), **args.alt_overrides}
+        args.alt_label = f"CVSD-Reg with `{os.path.relpath(args.alt_config.resolve(), REPO)}`"
     if args.alt_overrides and "ours_alt" not in args.methods:
         args.methods.append("ours_alt")
     for v in args.variants:
@@ -829,12 +849,15 @@ def main(argv=None):
         # Report what the CSV's run was, not this re-report's defaults.
         run_meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
         for key in ("offsets_per_pair", "variants", "methods", "seed", "quick", "no_negatives", "overrides",
-                    "alt_overrides"):
+                    "alt_overrides", "alt_label", "first_offset"):
             if key in run_meta:
                 setattr(args, key, run_meta[key])
     else:
         run_meta = describe_run(args, this_command)
-    cases = build_cases(args.data, args.offsets_per_pair, args.variants, args.seed, args.quick, not args.no_negatives)
+    if args.alt_label:
+        METHOD_LABELS["ours_alt"] = args.alt_label
+    cases = build_cases(args.data, args.offsets_per_pair, args.variants, args.seed, args.quick,
+                        not args.no_negatives, args.first_offset)
     if args.from_csv:
         rows = read_rows(args.from_csv)
     else:
@@ -883,7 +906,8 @@ def main(argv=None):
     if "ours_alt" in conf:
         meta["alt_targets"] = check_targets(stats, conf, rows, me="ours_alt")
     body = render_markdown(rows, stats, conf, targets, meta)
-    write_markdown_section(out, "registration", "Registration", body)
+    title = "Registration" if args.section == "registration" else f"Registration ({args.section})"
+    write_markdown_section(out, args.section, title, body)
     plot(rows, stats, conf, figure)
     print(body)
     print(f"\nwrote {rel(out)}, {rel(csv_path)}, {rel(figure)}")

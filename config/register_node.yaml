@@ -14,11 +14,15 @@
 #     recipe:
 #       ransac:
 #         num_hypotheses: 5000
+# or name a partial recipe file whose keys become the recipe.* defaults, e.g. the FPFH
+# backend's own (more superpoints, tighter RANSAC threshold; see config/fpfh_recipe.yaml):
+#     recipe_file: fpfh_recipe.yaml
 register_node:
   ros__parameters:
     map_frame: map            # frame of the map and of every published pose
     map_path: ""              # prior map file (.pcd/.ply/.bin/.npy) loaded at start; "" = wait for map_points
-    min_confidence: 0.9       # below this no pose is published (0.9 ~ 19 LGR inliers with the default recipe)
+    recipe_file: ""           # partial recipe YAML over config/cvsd_reg.yaml ("" = the paper's recipe)
+    min_confidence: 0.9       # below this no pose is published (0.9 = 41 LGR inliers with the default confidence)
     mode: continuous          # continuous: register every query (newest wins) | on_demand: only after ~/relocalize
     query_qos: sensor_data    # sensor_data (best effort, as LiDAR drivers publish) | reliable
     map_voxel_size: 0.2       # [m] map downsampling before splitting into submaps (0 keeps all points)

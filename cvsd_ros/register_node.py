@@ -129,6 +129,9 @@ NODE_PARAMETERS: dict[str, ParamSpec] = {
                                      "covariance); submaps farther away are skipped.", (0.0, _BIG), read_only=False),
     "diagnostics_period": ParamSpec(float, "Period [s] of /diagnostics (also published after every result).",
                                     (0.05, 3600.0)),
+    "recipe_file": ParamSpec(str, "Partial recipe YAML whose keys replace config/cvsd_reg.yaml's as the defaults "
+                                  "of recipe.*, backend and checkpoint (e.g. fpfh_recipe.yaml); a bare name is "
+                                  "looked up beside register_node.yaml; empty = the paper's recipe."),
     "backend": ParamSpec(str, "Descriptor backend of the registration recipe: fpfh (classical) or cvsd "
                               "(learned); default from config/cvsd_reg.yaml."),
     "checkpoint": ParamSpec(str, "Checkpoint (directory or .safetensors) of the cvsd backend; default from "
@@ -219,17 +222,40 @@ def read_params_file(path: Path, node_name: str = NODE_NAME) -> dict[str, Any]:
     return walk(params, "")
 
 
-def recipe_defaults() -> dict[str, Any]:
-    """The recipe's flattened defaults from cvsd_model (config/cvsd_reg.yaml), minus aliased keys."""
-    values = flatten(load_config())
+def resolve_recipe_file(name: str) -> Path | None:
+    """'' -> None; an existing path as given; a bare name beside the node's defaults file
+    (share/cvsd_ros/config once installed, so `recipe_file: fpfh_recipe.yaml` works anywhere)."""
+    if not name:
+        return None
+    path = Path(name).expanduser()
+    if path.is_file():
+        return path
+    beside = default_params_file().parent / name
+    if not path.is_absolute() and beside.is_file():
+        return beside
+    raise RegisterNodeError(f"parameter 'recipe_file': no recipe file {name!r} "
+                            f"(looked at {path.resolve()} and {beside})")
+
+
+def _recipe(recipe_file: Path | None) -> dict[str, Any]:
+    try:
+        return flatten(load_config(recipe_file))
+    except (ConfigError, OSError) as exc:
+        raise RegisterNodeError(f"parameter 'recipe_file': {exc}") from exc
+
+
+def recipe_defaults(recipe_file: Path | None = None) -> dict[str, Any]:
+    """The recipe's flattened defaults from cvsd_model (config/cvsd_reg.yaml, then `recipe_file`),
+    minus the keys the node aliases (backend, checkpoint)."""
+    values = _recipe(recipe_file)
     return {key: value for key, value in values.items() if key not in RECIPE_ALIASES.values()}
 
 
-def node_defaults(params_file: Path | None = None) -> dict[str, Any]:
+def node_defaults(params_file: Path | None = None, recipe_file: Path | None = None) -> dict[str, Any]:
     """Defaults of every node-level parameter: register_node.yaml, and for backend/checkpoint
-    the recipe's own defaults unless that file overrides them."""
+    the recipe's own defaults (with `recipe_file` applied) unless that file overrides them."""
     from_file = read_params_file(params_file or default_params_file())
-    recipe = flatten(load_config())
+    recipe = _recipe(recipe_file)
     defaults = {name: recipe[key] for name, key in RECIPE_ALIASES.items()}
     for name in NODE_PARAMETERS:
         if name in from_file:
@@ -355,9 +381,14 @@ class RegisterNode(Node):
     # -- parameters -------------------------------------------------------------------------
 
     def _declare_parameters(self, params_file: Path | None) -> None:
-        defaults = node_defaults(params_file)
-        specs = [(name, spec, defaults[name]) for name, spec in NODE_PARAMETERS.items()]
-        recipe = recipe_defaults()
+        # recipe_file first: its value (params file or command line) sets the other defaults.
+        spec = NODE_PARAMETERS["recipe_file"]
+        self.declare_parameter("recipe_file", node_defaults(params_file)["recipe_file"],
+                               spec.descriptor("recipe_file"))
+        self._recipe_file = resolve_recipe_file(self._value("recipe_file"))
+        defaults = node_defaults(params_file, self._recipe_file)
+        specs = [(name, spec, defaults[name]) for name, spec in NODE_PARAMETERS.items() if name != "recipe_file"]
+        recipe = recipe_defaults(self._recipe_file)
         for key, value in recipe.items():
             spec = RECIPE_PARAMETERS.get(key) or ParamSpec(
                 type(value), f"Registration recipe value {key} (see config/cvsd_reg.yaml).")
@@ -377,7 +408,7 @@ class RegisterNode(Node):
 
     def recipe_overrides(self) -> dict[str, Any]:
         """Dotted recipe keys -> current parameter values (including backend/checkpoint)."""
-        values = {key: self._value(RECIPE_PREFIX + key) for key in recipe_defaults()}
+        values = {key: self._value(RECIPE_PREFIX + key) for key in recipe_defaults(self._recipe_file)}
         values.update({key: self._value(name) for name, key in RECIPE_ALIASES.items()})
         return values
 

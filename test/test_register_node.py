@@ -144,7 +144,7 @@ def test_parameters_have_descriptors_and_documented_defaults(context):
                 assert descriptor.floating_point_range or descriptor.integer_range, key
             assert node.get_parameter(f"recipe.{key}").value == value, key
         # The node's own YAML repeats no recipe value.
-        assert not any(key.startswith("recipe") for key in yaml_params)
+        assert not any(key.startswith("recipe.") for key in yaml_params)
         assert set(recipe_defaults()) <= set(recipe_yaml)
         # The Registrator runs the declared recipe.
         assert flatten(node.registrator.config) == recipe_yaml
@@ -162,6 +162,7 @@ def test_parameters_have_descriptors_and_documented_defaults(context):
     ([Parameter("recipe.device", value="tpu")], "device"),
     ([Parameter("backend", value="sift")], "unknown descriptor backend"),
     ([Parameter("map_path", value="/nonexistent/map.pcd")], "map_path"),
+    ([Parameter("recipe_file", value="no_such_recipe.yaml")], "recipe_file"),
 ])
 def test_invalid_parameters_are_rejected_with_a_clear_message(context, overrides, message):
     with pytest.raises(RegisterNodeError, match=message):
@@ -559,3 +560,28 @@ def test_cvsd_backend_is_selectable(context, town, tmp_path):
     with pytest.raises(RegisterNodeError, match="no checkpoint at"):
         build_node(context, FAST_PARAMS + [Parameter("backend", value="cvsd"),
                                            Parameter("checkpoint", value=str(tmp_path / "missing"))])
+
+
+def test_recipe_file_sets_the_recipe_defaults(context, tmp_path):
+    """recipe_file: fpfh_recipe.yaml (found beside register_node.yaml) changes the recipe.* defaults
+    to the file's values, keeps the others, and the pipeline is built from them; explicit recipe.*
+    parameters still win, and a file with an unknown key is refused by name."""
+    node = build_node(context, [Parameter("recipe_file", value="fpfh_recipe.yaml")], start_worker=False)
+    try:
+        assert node.get_parameter("recipe.matching.num_superpoints").value == 4096
+        assert node.get_parameter("recipe.ransac.inlier_threshold").value == 1.0
+        assert node.get_parameter("recipe.lgr.inlier_threshold").value == 0.6
+        config = node.relocalizer.registrator.config
+        assert (config.matching.num_superpoints, config.matching.top_k, config.ransac.inlier_threshold) == (4096, 1024, 1.0)
+    finally:
+        node.destroy_node()
+    node = build_node(context, [Parameter("recipe_file", value="fpfh_recipe.yaml"),
+                                Parameter("recipe.matching.top_k", value=256)], start_worker=False)
+    try:
+        assert node.relocalizer.registrator.config.matching.top_k == 256
+    finally:
+        node.destroy_node()
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("matching:\n  num_superpoint: 10\n")
+    with pytest.raises(RegisterNodeError, match="recipe_file.*num_superpoint"):
+        build_node(context, [Parameter("recipe_file", value=str(broken))], start_worker=False)

@@ -134,3 +134,33 @@ def test_one_off_register_on_simulated_scene():
     result = register(scan_b, scan_a, **{"ransac.num_hypotheses": 5000})
     rte, rre = relative_errors(result.transform, invert_transform(T_world_a) @ T_world_b)
     assert rte < 0.5 and rre < 1.0
+
+
+def test_fpfh_recipe_changes_only_its_keys():
+    """config/fpfh_recipe.yaml replaces exactly M, K and delta_r; the rest stays the paper's recipe."""
+    from cvsd_model.config import DEFAULTS_FILE, flatten
+    paper = flatten(load_config())
+    fpfh = flatten(load_config(DEFAULTS_FILE.parent / "fpfh_recipe.yaml"))
+    changed = {k: (paper[k], fpfh[k]) for k in paper if paper[k] != fpfh[k]}
+    assert changed == {"matching.num_superpoints": (2048, 4096), "matching.top_k": (512, 1024),
+                       "ransac.inlier_threshold": (1.5, 1.0)}
+    assert (paper["ransac.num_hypotheses"], paper["lgr.iterations"], paper["lgr.inlier_threshold"]) == (20000, 50, 0.6)
+
+
+@pytest.mark.parametrize("source_frame", [3, 5])
+def test_fpfh_recipe_registers_sparse_kitti(shared_data, source_frame):
+    """16 of 64 KITTI beams (every 4th) in both scans, 2-3.6 m apart, under a 150 deg / 7 m offset:
+    the FPFH recipe lands within 1 m / 2 deg of the ICP-refined reference."""
+    from cvsd_model.config import DEFAULTS_FILE
+    from cvsd_model.data.augment import keep_every_nth_beam
+    pair = next(p for p in load_kitti_pairs(shared_data / "kitti_odometry_00" / "pairs_velodyne_frame.txt")
+                if p.kind == "icp_refined" and (p.target_frame, p.source_frame) == (0, source_frame))
+    offset = np.eye(4)
+    offset[:3, :3] = rotation_about_axis([0, 0, 1], np.radians(150.0))
+    offset[:3, 3] = [5.0, -4.9, 0.0]
+    source = transform_points(offset, keep_every_nth_beam(read_points(pair.src), 4, 64))
+    target = keep_every_nth_beam(read_points(pair.tgt), 4, 64)
+    result = Registrator(load_config(DEFAULTS_FILE.parent / "fpfh_recipe.yaml")).register(source, target)
+    rte, rre = relative_errors(result.transform, pair.T_tgt_src @ invert_transform(offset))
+    assert rte < 1.0 and rre < 2.0, f"RTE {rte:.2f} m, RRE {rre:.2f} deg"
+    assert result.confidence > 0.9
