@@ -2,16 +2,18 @@
 # recipe, which stays the default); every other key keeps the paper's value.
 #   cvsd-register SOURCE TARGET --config config/fpfh_recipe.yaml
 #   load_config("config/fpfh_recipe.yaml")
-#   register_node: set the same keys as recipe.* parameters (config/register_node.yaml shows how)
+#   register_node: recipe_file: fpfh_recipe.yaml (see config/register_node.yaml)
 #
 # Why FPFH needs more, tighter correspondences than the paper's M_inf 2048 / K_inf 512 / 1.5 m:
 # the paper's values go with the learned descriptor, whose confidence head (w_k) removes most wrong
 # pairs before RANSAC. FPFH has no such head (w_k = 1), and on sparse scans (every 4th beam of a
 # 64-beam KITTI scan) the ground rings give many pairs that agree with "the sensor did not move".
 # With delta_r = 1.5 m RANSAC then cannot tell the true pose from one 1-1.5 m short of it, and LGR
-# (delta_lgr 0.6 m) stays there. Measured by bench/registration.py on real pairs, 4 held-out offsets
-# per pair x 3 RANSAC seeds (468 runs, docs/benchmarks.md): 15 failures at 1 m / 2 deg with the
-# paper's values, 5 with delta_r 1.0 m alone, 1 with the three values below.
+# (delta_lgr 0.6 m) stays there. bench/registration.py (docs/benchmarks.md), SR at 1 m / 2 deg on
+# the precise real pairs, full / sparse / dropout:
+#   offsets 0-1 (where these values were chosen): paper 100 / 96.2 / 96.2 %, this file 100 / 100 / 100 %
+#   held-out offsets 2-5:                           paper 98.1 / 94.2 / 98.1 %, this file 100 / 98.1 / 100 %
+# Not solved by either: the Livox MID-100 pair mlcc_mid100_L2_12_13 (5 of 8 held-out cases fail).
 matching:
   num_superpoints: 4096
   top_k: 1024
