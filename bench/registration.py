@@ -744,9 +744,10 @@ def cases_text(cases: list[Case], args) -> str:
     n_pos = sum(1 for c in cases if c.group != "negative")
     n_neg = sum(1 for c in cases if c.group == "negative")
     pairs = sorted({c.pair for c in cases if c.group != "negative"})
-    return (f"Cases: {len(pairs)} pairs of `reference_pairs.json` x {args.offsets_per_pair if not args.quick else 1} "
-            f"seeded random offsets (indices {getattr(args, 'first_offset', 0)}-"
-            f"{getattr(args, 'first_offset', 0) + (args.offsets_per_pair if not args.quick else 1) - 1}, seed {args.seed}; yaw uniform in +-180 deg, horizontal translation "
+    n_offsets = 1 if args.quick else args.offsets_per_pair
+    return (f"Cases: {len(pairs)} pairs of `reference_pairs.json` x {n_offsets} seeded random offsets "
+            f"(indices {args.first_offset}-{args.first_offset + n_offsets - 1}, seed {args.seed}; "
+            f"yaw uniform in +-180 deg, horizontal translation "
             f"uniform in 0-10 m, applied to the source) x variants {', '.join(args.variants)} = {n_pos} positive "
             f"cases, plus {n_neg} negative cases (unrelated scans of different datasets, all variants). "
             f"`sparse` keeps every {SPARSE_EVERY}th beam of both clouds (beam ids from the elevation angle, "

@@ -6,10 +6,9 @@
 #
 # Why FPFH needs more, tighter correspondences than the paper's M_inf 2048 / K_inf 512 / 1.5 m:
 # the paper's values go with the learned descriptor, whose confidence head (w_k) removes most wrong
-# pairs before RANSAC. FPFH has no such head (w_k = 1), and on sparse scans (every 4th beam of a
-# 64-beam KITTI scan) the ground rings give many pairs that agree with "the sensor did not move".
-# With delta_r = 1.5 m RANSAC then cannot tell the true pose from one 1-1.5 m short of it, and LGR
-# (delta_lgr 0.6 m) stays there. bench/registration.py (docs/benchmarks.md), SR at 1 m / 2 deg on
+# pairs before RANSAC. FPFH has no such head (w_k = 1). On sparse scans (every 4th beam of a
+# 64-beam KITTI scan), with delta_r = 1.5 m, a pose about 1 m off gets as much RANSAC support as the
+# true one (likely from ground rings matched at equal range). bench/registration.py (docs/benchmarks.md), SR at 1 m / 2 deg on
 # the precise real pairs, full / sparse / dropout:
 #   offsets 0-1 (where these values were chosen): paper 100 / 96.2 / 96.2 %, this file 100 / 100 / 100 %
 #   held-out offsets 2-5:                           paper 98.1 / 94.2 / 98.1 %, this file 100 / 98.1 / 100 %

@@ -382,13 +382,15 @@ class RegisterNode(Node):
 
     def _declare_parameters(self, params_file: Path | None) -> None:
         # recipe_file first: its value (params file or command line) sets the other defaults.
-        spec = NODE_PARAMETERS["recipe_file"]
-        self.declare_parameter("recipe_file", node_defaults(params_file)["recipe_file"],
-                               spec.descriptor("recipe_file"))
-        self._recipe_file = resolve_recipe_file(self._value("recipe_file"))
-        defaults = node_defaults(params_file, self._recipe_file)
+        defaults = node_defaults(params_file)
+        self.declare_parameter("recipe_file", defaults["recipe_file"],
+                               NODE_PARAMETERS["recipe_file"].descriptor("recipe_file"))
+        recipe_file = resolve_recipe_file(self._value("recipe_file"))
+        if recipe_file is not None:
+            defaults = node_defaults(params_file, recipe_file)
         specs = [(name, spec, defaults[name]) for name, spec in NODE_PARAMETERS.items() if name != "recipe_file"]
-        recipe = recipe_defaults(self._recipe_file)
+        recipe = recipe_defaults(recipe_file)
+        self._recipe_keys = tuple(recipe)  # the same keys whatever the file; read once, here
         for key, value in recipe.items():
             spec = RECIPE_PARAMETERS.get(key) or ParamSpec(
                 type(value), f"Registration recipe value {key} (see config/cvsd_reg.yaml).")
@@ -408,7 +410,7 @@ class RegisterNode(Node):
 
     def recipe_overrides(self) -> dict[str, Any]:
         """Dotted recipe keys -> current parameter values (including backend/checkpoint)."""
-        values = {key: self._value(RECIPE_PREFIX + key) for key in recipe_defaults(self._recipe_file)}
+        values = {key: self._value(RECIPE_PREFIX + key) for key in self._recipe_keys}
         values.update({key: self._value(name) for name, key in RECIPE_ALIASES.items()})
         return values
 
