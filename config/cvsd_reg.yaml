@@ -29,6 +29,16 @@ lgr:
   # among its patch_size nearest dense points. 0 refines on the superpoint pairs only.
   patch_size: 16
 
+verification:
+  # Not in the paper, whose recipe refines only RANSAC's best hypothesis (num_starts 1, the
+  # default). With num_starts N > 1, the N best RANSAC hypotheses that differ pairwise by more than
+  # distinct_translation or distinct_rotation_deg are each refined by LGR, and the refined pose
+  # under which the most source points fall in a target-occupied cell of edge overlap_cell wins.
+  num_starts: 1
+  distinct_translation: 1.0    # [m]
+  distinct_rotation_deg: 3.0   # [deg]
+  overlap_cell: 0.3            # [m] about the dense points' spacing (fpfh.voxel_size)
+
 confidence:
   # confidence = sigmoid((n_inliers - inlier_midpoint) / inlier_scale) where n_inliers counts the
   # dense correspondences within delta_lgr after LGR. Measured by bench/registration.py (real

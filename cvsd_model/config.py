@@ -45,6 +45,14 @@ class LgrConfig:
 
 
 @dataclass(frozen=True)
+class VerificationConfig:
+    num_starts: int
+    distinct_translation: float
+    distinct_rotation_deg: float
+    overlap_cell: float
+
+
+@dataclass(frozen=True)
 class ConfidenceConfig:
     inlier_midpoint: float
     inlier_scale: float
@@ -78,6 +86,7 @@ class RegistrationConfig:
     matching: MatchingConfig
     ransac: RansacConfig
     lgr: LgrConfig
+    verification: VerificationConfig
     confidence: ConfidenceConfig
     fpfh: FpfhConfig
     cvsd: CvsdConfig
@@ -98,6 +107,10 @@ class RegistrationConfig:
             (self.lgr.iterations >= 0, "lgr.iterations must be >= 0"),
             (self.lgr.inlier_threshold > 0, "lgr.inlier_threshold must be > 0"),
             (self.lgr.patch_size >= 0, "lgr.patch_size must be >= 0 (0 refines on superpoints)"),
+            (self.verification.num_starts >= 1, "verification.num_starts must be >= 1 (1: the paper's recipe)"),
+            (self.verification.distinct_translation >= 0, "verification.distinct_translation must be >= 0"),
+            (self.verification.distinct_rotation_deg >= 0, "verification.distinct_rotation_deg must be >= 0"),
+            (self.verification.overlap_cell > 0, "verification.overlap_cell must be > 0"),
             (self.confidence.inlier_scale > 0, "confidence.inlier_scale must be > 0"),
             (self.fpfh.voxel_size > 0, "fpfh.voxel_size must be > 0"),
             (self.fpfh.normal_radius > 0 and self.fpfh.feature_radius > 0, "fpfh radii must be > 0"),

@@ -3,6 +3,9 @@
     points --describe--> Descriptors --match--> top-K (s = ReLU(C) * w)
            --ransac_3pt--> T0 --local_geometric_refinement--> T, confidence
 
+With verification.num_starts > 1 (not the paper's recipe) the best distinct RANSAC hypotheses
+are each refined and the refined pose with the largest `overlap_fraction` is kept.
+
 `Registrator` holds a configuration and a descriptor backend; `describe` a map once and pass
 the Descriptors to `register` as often as needed. `register()` is the one-off form.
 """
@@ -18,7 +21,7 @@ import torch
 
 from cvsd_model.config import RegistrationConfig, load_config
 from cvsd_model.descriptors.base import Descriptors, make_backend
-from cvsd_model.estimation import local_geometric_refinement, ransac_3pt
+from cvsd_model.estimation import local_geometric_refinement, overlap_fraction, ransac_3pt
 from cvsd_model.matching import (
     cosine_similarity,
     expand_to_patches,
@@ -114,14 +117,18 @@ class Registrator:
             if len(corr) < 3:
                 raise ValueError(f"only {len(corr)} correspondences: the clouds share no matchable structure")
             t0 = time.perf_counter()
+            verify = cfg.verification
             initial = ransac_3pt(
                 src_xyz, tgt_xyz, scores=scores, num_hypotheses=cfg.ransac.num_hypotheses,
                 inlier_threshold=cfg.ransac.inlier_threshold, seed=cfg.seed, chunk_size=cfg.ransac.chunk_size,
+                num_best=verify.num_starts, distinct_translation=verify.distinct_translation,
+                distinct_rotation_deg=verify.distinct_rotation_deg,
             )
             timings["ransac"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()
-            if cfg.lgr.patch_size > 0 and "dense_points" in src.extras and "dense_points" in tgt.extras:
+            dense = "dense_points" in src.extras and "dense_points" in tgt.extras
+            if cfg.lgr.patch_size > 0 and dense:
                 src_xyz, tgt_xyz, scores = expand_to_patches(
                     src.extras["dense_points"], src.extras["dense_features"],
                     tgt.extras["dense_points"], tgt.extras["dense_features"],
@@ -129,11 +136,22 @@ class Registrator:
                     cfg.lgr.patch_size,
                 )
                 src_xyz, tgt_xyz, scores = src_xyz.double(), tgt_xyz.double(), scores.double()
-            T, mask = local_geometric_refinement(
-                src_xyz, tgt_xyz, scores, initial.transform,
-                iterations=cfg.lgr.iterations, inlier_threshold=cfg.lgr.inlier_threshold,
-            )
+            refined = [
+                local_geometric_refinement(
+                    src_xyz, tgt_xyz, scores, start,
+                    iterations=cfg.lgr.iterations, inlier_threshold=cfg.lgr.inlier_threshold,
+                )
+                for start in initial.candidates
+            ]
             timings["lgr"] = time.perf_counter() - t0
+            if len(refined) > 1:
+                t0 = time.perf_counter()
+                clouds = (src.extras["dense_points"], tgt.extras["dense_points"]) if dense else (src.points, tgt.points)
+                overlap = overlap_fraction(*clouds, torch.stack([T for T, _ in refined]), verify.overlap_cell)
+                T, mask = refined[int(torch.argmax(overlap))]
+                timings["verify"] = time.perf_counter() - t0
+            else:
+                T, mask = refined[0]
 
         num_inliers = int(mask.sum())
         timings["total"] = time.perf_counter() - start

@@ -154,6 +154,14 @@ RECIPE_PARAMETERS: dict[str, ParamSpec] = {
     "lgr.inlier_threshold": ParamSpec(float, "delta_lgr [m]: LGR inlier distance.", (1e-3, 1000.0)),
     "lgr.patch_size": ParamSpec(int, "LGR on dense patches: points per matched superpoint (0: refine on "
                                      "superpoints).", (0, 10**5)),
+    "verification.num_starts": ParamSpec(int, "Distinct RANSAC hypotheses refined by LGR; the one whose source "
+                                              "overlaps the target most wins (1: the paper's recipe).", (1, 1000)),
+    "verification.distinct_translation": ParamSpec(float, "Hypotheses closer than this [m] and than "
+                                                          "distinct_rotation_deg count as one.", (0.0, 1000.0)),
+    "verification.distinct_rotation_deg": ParamSpec(float, "Hypotheses closer than this [deg] and than "
+                                                           "distinct_translation count as one.", (0.0, 180.0)),
+    "verification.overlap_cell": ParamSpec(float, "Cell edge [m] of the source-in-target overlap score.",
+                                           (1e-3, 100.0)),
     "confidence.inlier_midpoint": ParamSpec(float, "Inlier count at which confidence is 0.5.", (0.0, 1e6)),
     "confidence.inlier_scale": ParamSpec(float, "Inlier count scale of the confidence sigmoid.", (1e-3, 1e6)),
     "fpfh.voxel_size": ParamSpec(float, "FPFH backend: voxel edge [m] before normals and features.", (1e-3, 100.0)),

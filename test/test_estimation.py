@@ -2,7 +2,7 @@
 import numpy as np
 import torch
 
-from cvsd_model.estimation import local_geometric_refinement, ransac_3pt
+from cvsd_model.estimation import distinct_best, local_geometric_refinement, overlap_fraction, ransac_3pt
 from cvsd_model.geometry import make_transform, relative_errors, rotation_about_axis
 from cvsd_model.matching import cosine_similarity, mutual_nearest_neighbours, select_top_k
 
@@ -70,3 +70,62 @@ def test_mutual_nearest_neighbours_and_top_k_by_score():
     # negative similarity never scores above zero (ReLU)
     corr = select_top_k(torch.tensor([0]), torch.tensor([0]), torch.tensor([-0.7]), torch.tensor([1.0]), k=1)
     assert corr.score.item() == 0.0
+
+
+def test_ransac_candidates_hold_both_motions_best_first():
+    # 150 pairs follow motion A, 100 follow motion B (40 deg of yaw and 6 m away from A), 250 are
+    # outliers: the best hypothesis is A, the best one distinct from it is B.
+    rng = np.random.default_rng(3)
+    T_a = known_pose()
+    T_b = T_a.copy()
+    T_b[:3, :3] = rotation_about_axis([0, 0, 1], np.radians(40.0)) @ T_a[:3, :3]
+    T_b[:3, 3] += [6.0, 0.0, 0.0]
+    src = rng.uniform(-40, 40, size=(500, 3))
+    tgt = rng.uniform(-40, 40, size=(500, 3))
+    tgt[:150] = src[:150] @ T_a[:3, :3].T + T_a[:3, 3]
+    tgt[150:250] = src[150:250] @ T_b[:3, :3].T + T_b[:3, 3]
+    result = ransac_3pt(torch.tensor(src), torch.tensor(tgt), num_hypotheses=20000, inlier_threshold=1.0,
+                        seed=0, num_best=4)
+    assert 2 <= result.candidates.shape[0] <= 4
+    assert torch.equal(result.candidates[0], result.transform)
+    rte_a, rre_a = relative_errors(result.candidates[0].numpy(), T_a)
+    rte_b, rre_b = relative_errors(result.candidates[1].numpy(), T_b)
+    assert rte_a < 0.1 and rre_a < 0.1 and rte_b < 0.1 and rre_b < 0.1
+    single = ransac_3pt(torch.tensor(src), torch.tensor(tgt), num_hypotheses=20000, inlier_threshold=1.0, seed=0)
+    assert torch.equal(single.transform, result.transform)  # num_best does not change the winner
+    assert single.candidates.shape[0] == 1
+
+
+def test_distinct_best_suppresses_near_duplicates():
+    def pose(yaw_deg, x):
+        T = np.eye(4)
+        T[:3, :3] = rotation_about_axis([0, 0, 1], np.radians(yaw_deg))
+        T[0, 3] = x
+        return T
+
+    # keys rank: 0 best; 1 is 0.5 m / 1 deg from 0 (suppressed); 2 is 2 m away (kept);
+    # 3 is 0.2 m but 10 deg from 0 (kept); 4 duplicates 2 (suppressed).
+    poses = torch.tensor(np.stack([pose(0, 0), pose(1, 0.5), pose(0, 2.0), pose(10, 0.2), pose(0.5, 2.3)]))
+    keys = torch.tensor([5.0, 4.0, 3.0, 2.0, 1.0], dtype=torch.float64)
+    chosen = distinct_best(poses, keys, 10, min_translation=1.0, min_rotation_deg=3.0)
+    assert [int(torch.nonzero((poses == c).all(dim=(1, 2)))[0]) for c in chosen] == [0, 2, 3]
+    assert distinct_best(poses, keys, 2, 1.0, 3.0).shape[0] == 2
+
+
+def test_overlap_fraction_counts_source_points_in_target_cells():
+    # Target: one point at the centre of each 1 m cell of a 10 x 10 x 1 slab; source = the same
+    # points. Identity: all 100 land in occupied cells. Shifted 3 cells along x: 70 of 100 do.
+    # Shifted 0.4 m: still within the same cells (centres move 0.4 of 0.5 to the border).
+    centres = torch.tensor([[x + 0.5, y + 0.5, 0.5] for x in range(10) for y in range(10)], dtype=torch.float64)
+    shifts = [0.0, 3.0, 0.4, 20.0]
+    transforms = torch.eye(4, dtype=torch.float64).repeat(len(shifts), 1, 1)
+    transforms[:, 0, 3] = torch.tensor(shifts, dtype=torch.float64)
+    got = overlap_fraction(centres, centres, transforms, cell_size=1.0)
+    torch.testing.assert_close(got, torch.tensor([1.0, 0.7, 1.0, 0.0], dtype=torch.float64))
+    # a rotation by 90 deg about the slab's centre maps the slab onto itself
+    R = torch.tensor(rotation_about_axis([0, 0, 1], np.pi / 2))
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = R
+    pivot = torch.tensor([5.0, 5.0, 0.0], dtype=torch.float64)
+    T[:3, 3] = pivot - R @ pivot
+    assert overlap_fraction(centres, centres, T[None], 1.0).item() == 1.0
