@@ -15,7 +15,7 @@
 #       ransac:
 #         num_hypotheses: 5000
 # or name a partial recipe file whose keys become the recipe.* defaults, e.g. the FPFH
-# backend's own (more superpoints, tighter RANSAC threshold; see config/fpfh_recipe.yaml):
+# backend's own (8 RANSAC hypotheses refined, the best-overlapping kept; see config/fpfh_recipe.yaml):
 #     recipe_file: fpfh_recipe.yaml
 register_node:
   ros__parameters:

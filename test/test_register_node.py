@@ -568,17 +568,17 @@ def test_recipe_file_sets_the_recipe_defaults(context, tmp_path):
     parameters still win, and a file with an unknown key is refused by name."""
     node = build_node(context, [Parameter("recipe_file", value="fpfh_recipe.yaml")], start_worker=False)
     try:
-        assert node.get_parameter("recipe.matching.num_superpoints").value == 4096
-        assert node.get_parameter("recipe.ransac.inlier_threshold").value == 1.0
+        assert node.get_parameter("recipe.verification.num_starts").value == 8
+        assert node.get_parameter("recipe.matching.num_superpoints").value == 2048
         assert node.get_parameter("recipe.lgr.inlier_threshold").value == 0.6
         config = node.relocalizer.registrator.config
-        assert (config.matching.num_superpoints, config.matching.top_k, config.ransac.inlier_threshold) == (4096, 1024, 1.0)
+        assert (config.verification.num_starts, config.matching.top_k, config.ransac.inlier_threshold) == (8, 512, 1.5)
     finally:
         node.destroy_node()
     node = build_node(context, [Parameter("recipe_file", value="fpfh_recipe.yaml"),
-                                Parameter("recipe.matching.top_k", value=256)], start_worker=False)
+                                Parameter("recipe.verification.num_starts", value=3)], start_worker=False)
     try:
-        assert node.relocalizer.registrator.config.matching.top_k == 256
+        assert node.relocalizer.registrator.config.verification.num_starts == 3
     finally:
         node.destroy_node()
     broken = tmp_path / "broken.yaml"

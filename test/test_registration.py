@@ -96,6 +96,9 @@ def test_config_rejects_unknown_and_mistyped_keys():
     assert (default.matching.num_superpoints, default.matching.top_k) == (2048, 512)
     assert (default.ransac.num_hypotheses, default.ransac.inlier_threshold) == (20000, 1.5)
     assert (default.lgr.iterations, default.lgr.inlier_threshold) == (50, 0.6)
+    assert default.verification.num_starts == 1  # the paper refines RANSAC's best hypothesis only
+    with pytest.raises(ConfigError, match="verification.num_starts must be >= 1"):
+        load_config(**{"verification.num_starts": 0})
 
 
 def test_cli_prints_transform_and_fails_cleanly(shared_data, tmp_path):
