@@ -23,6 +23,13 @@ class ConfigError(ValueError):
     """A configuration key or value is invalid."""
 
 
+#: cvsd.intensity_rule: "checkpoint" (the rule the network was trained with) or one of the
+#: network's own rules, cvsd_model.backbone.voxelization.INTENSITY_RULES (test_ptv3 checks).
+INTENSITY_RULE_CHOICES = ("checkpoint", "auto", "scale", "zero")
+#: cvsd.precision (see cvsd_model.descriptors.cvsd.resolve_precision).
+PRECISION_CHOICES = ("auto", "float32", "bfloat16")
+
+
 @dataclass(frozen=True)
 class MatchingConfig:
     num_superpoints: int
@@ -116,11 +123,11 @@ class RegistrationConfig:
             (self.fpfh.normal_radius > 0 and self.fpfh.feature_radius > 0, "fpfh radii must be > 0"),
             (self.fpfh.max_range >= 0, "fpfh.max_range must be >= 0 (0 disables)"),
             (self.cvsd.voxel_size > 0, "cvsd.voxel_size must be > 0"),
-            (self.cvsd.intensity_rule in ("checkpoint", "auto", "scale", "zero"),
-             f"cvsd.intensity_rule must be checkpoint, auto, scale or zero, got {self.cvsd.intensity_rule!r}"),
+            (self.cvsd.intensity_rule in INTENSITY_RULE_CHOICES,
+             f"cvsd.intensity_rule must be one of {', '.join(INTENSITY_RULE_CHOICES)}, got {self.cvsd.intensity_rule!r}"),
             (self.cvsd.intensity_scale > 0, "cvsd.intensity_scale must be > 0"),
-            (self.cvsd.precision in ("auto", "float32", "bfloat16"),
-             f"cvsd.precision must be auto, float32 or bfloat16, got {self.cvsd.precision!r}"),
+            (self.cvsd.precision in PRECISION_CHOICES,
+             f"cvsd.precision must be one of {', '.join(PRECISION_CHOICES)}, got {self.cvsd.precision!r}"),
             (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
              f"device must be auto, cpu or cuda[:N], got {self.device!r}"),
         ]

@@ -61,7 +61,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float32
 from std_srvs.srv import Trigger
 
-from cvsd_model.config import ConfigError, flatten, load_config
+from cvsd_model.config import INTENSITY_RULE_CHOICES, PRECISION_CHOICES, ConfigError, flatten, load_config
 from cvsd_model.io import CloudReadError, read_points
 from cvsd_model.registration import Registrator
 from cvsd_ros.pointcloud2 import PointCloud2Error, cloud_to_array
@@ -173,10 +173,10 @@ RECIPE_PARAMETERS: dict[str, ParamSpec] = {
     "cvsd.voxel_size": ParamSpec(float, "cvsd backend: student voxel edge [m].", (1e-3, 100.0)),
     "cvsd.intensity_rule": ParamSpec(str, "cvsd backend: intensity normalisation (checkpoint: as trained; "
                                           "auto: by the cloud's maximum; scale; zero).",
-                                     choices=("checkpoint", "auto", "scale", "zero")),
+                                     choices=INTENSITY_RULE_CHOICES),
     "cvsd.intensity_scale": ParamSpec(float, "cvsd backend: divisor of the 'scale' intensity rule.", (1e-6, 1e9)),
     "cvsd.precision": ParamSpec(str, "cvsd backend: auto, float32 or bfloat16.",
-                                choices=("auto", "float32", "bfloat16")),
+                                choices=PRECISION_CHOICES),
 }
 
 
@@ -245,31 +245,30 @@ def resolve_recipe_file(name: str) -> Path | None:
                             f"(looked at {path.resolve()} and {beside})")
 
 
-def _recipe(recipe_file: Path | None) -> dict[str, Any]:
+def recipe_values(recipe_file: Path | None = None) -> dict[str, Any]:
+    """The recipe flattened (config/cvsd_reg.yaml, then `recipe_file`); a bad file is a RegisterNodeError."""
     try:
         return flatten(load_config(recipe_file))
     except (ConfigError, OSError) as exc:
         raise RegisterNodeError(f"parameter 'recipe_file': {exc}") from exc
 
 
-def recipe_defaults(recipe_file: Path | None = None) -> dict[str, Any]:
-    """The recipe's flattened defaults from cvsd_model (config/cvsd_reg.yaml, then `recipe_file`),
-    minus the keys the node aliases (backend, checkpoint)."""
-    values = _recipe(recipe_file)
+def recipe_defaults(recipe: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The recipe.* parameters: `recipe` (default: the paper's, `recipe_values()`) minus the keys
+    the node aliases (backend, checkpoint)."""
+    values = recipe_values() if recipe is None else recipe
     return {key: value for key, value in values.items() if key not in RECIPE_ALIASES.values()}
 
 
-def node_defaults(params_file: Path | None = None, recipe_file: Path | None = None) -> dict[str, Any]:
-    """Defaults of every node-level parameter: register_node.yaml, and for backend/checkpoint
-    the recipe's own defaults (with `recipe_file` applied) unless that file overrides them."""
-    from_file = read_params_file(params_file or default_params_file())
-    recipe = _recipe(recipe_file)
+def node_defaults(from_file: dict[str, Any], recipe: dict[str, Any], source: Path) -> dict[str, Any]:
+    """Defaults of every node-level parameter: `from_file` (register_node.yaml, read from
+    `source`), and for backend/checkpoint the recipe's values unless that file sets them."""
     defaults = {name: recipe[key] for name, key in RECIPE_ALIASES.items()}
     for name in NODE_PARAMETERS:
         if name in from_file:
             defaults[name] = from_file[name]
         elif name not in defaults:
-            raise RegisterNodeError(f"{params_file or default_params_file()}: no default for parameter {name!r}")
+            raise RegisterNodeError(f"{source}: no default for parameter {name!r}")
     return defaults
 
 
@@ -389,15 +388,15 @@ class RegisterNode(Node):
     # -- parameters -------------------------------------------------------------------------
 
     def _declare_parameters(self, params_file: Path | None) -> None:
-        # recipe_file first: its value (params file or command line) sets the other defaults.
-        defaults = node_defaults(params_file)
-        self.declare_parameter("recipe_file", defaults["recipe_file"],
+        source = params_file or default_params_file()
+        from_file = read_params_file(source)
+        # recipe_file first: its value (params file or command line) sets the recipe's defaults.
+        self.declare_parameter("recipe_file", from_file.get("recipe_file", ""),
                                NODE_PARAMETERS["recipe_file"].descriptor("recipe_file"))
-        recipe_file = resolve_recipe_file(self._value("recipe_file"))
-        if recipe_file is not None:
-            defaults = node_defaults(params_file, recipe_file)
+        full_recipe = recipe_values(resolve_recipe_file(self._value("recipe_file")))
+        defaults = node_defaults(from_file, full_recipe, source)
         specs = [(name, spec, defaults[name]) for name, spec in NODE_PARAMETERS.items() if name != "recipe_file"]
-        recipe = recipe_defaults(recipe_file)
+        recipe = recipe_defaults(full_recipe)
         self._recipe_keys = tuple(recipe)  # the same keys whatever the file; read once, here
         for key, value in recipe.items():
             spec = RECIPE_PARAMETERS.get(key) or ParamSpec(
@@ -661,6 +660,12 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # SIGINT shuts the context down under a running executor; if that lands inside a
+        # subscription's take, the binding raises a bare RuntimeError instead of the shutdown
+        # exception (seen ~1 in 8 test runs). A stop in progress is not a crash.
+        if rclpy.ok():
+            raise
     finally:
         try:
             executor.shutdown()

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from cvsd_model.backbone.ptv3 import PointTransformerV3, PTv3Config, SerializedAttention, build_partition
-from cvsd_model.backbone.voxelization import normalize_intensity, voxelize
+from cvsd_model.backbone.voxelization import INTENSITY_RULES, normalize_intensity, voxelize
+from cvsd_model.config import INTENSITY_RULE_CHOICES
 from cvsd_model.network import CvsdNetwork, NetworkConfig
 
 VOXEL = 0.1
@@ -204,6 +205,8 @@ def test_config_validation_names_the_problem():
         tiny_config(enc_depths=(1, 1))
     with pytest.raises(ValueError, match="intensity_rule"):
         tiny_config(intensity_rule="log")
+    # the registration config offers exactly the network's rules, plus "checkpoint"
+    assert INTENSITY_RULE_CHOICES == ("checkpoint", *INTENSITY_RULES)
     assert PTv3Config.from_dict(tiny_config().to_dict()) == tiny_config()
 
 

@@ -27,15 +27,16 @@ import math
 import torch
 import torch.nn.functional as F
 
-from cvsd_model.backbone.voxelization import INTENSITY_RULES
 from cvsd_model.checkpoint import load_checkpoint
+from cvsd_model.config import PRECISION_CHOICES
 from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, register_backend
 
 #: float32: exact reference arithmetic. bfloat16: torch.autocast (matmuls, convolutions and
 #: attention in bfloat16, norms and reductions in float32); ~1.8x faster on CPUs with AMX or
-#: AVX512-BF16 and on recent GPUs, descriptors within cosine ~0.996 of float32; slow on CPUs
-#: without bfloat16 instructions. auto: bfloat16 where the device has fast bfloat16, else float32.
-PRECISIONS = ("auto", "float32", "bfloat16")
+#: AVX512-BF16 and on recent GPUs (descriptor cosine to float32: docs/benchmarks.md, Backbone);
+#: slow on CPUs without bfloat16 instructions. auto: bfloat16 where the device has fast
+#: bfloat16, else float32.
+PRECISIONS = PRECISION_CHOICES
 
 
 def fast_bfloat16(device: torch.device) -> bool:
@@ -94,11 +95,8 @@ class CvsdBackend(DescriptorBackend):
                 f"for {trained_voxel} m voxels; set cvsd.voxel_size to {trained_voxel}"
             )
         self.precision = resolve_precision(cvsd.precision, self.device)
-        rule = cvsd.intensity_rule
+        rule = cvsd.intensity_rule  # one of config.INTENSITY_RULE_CHOICES (RegistrationConfig.validate)
         if rule != "checkpoint":
-            if rule not in INTENSITY_RULES:
-                raise ValueError(f"cvsd.intensity_rule must be checkpoint or one of {', '.join(INTENSITY_RULES)}, "
-                                 f"got {rule!r}")
             # The input rule changes no weight: swap it on the loaded network's config.
             backbone.config = dataclasses.replace(backbone.config, intensity_rule=rule,
                                                   intensity_scale=cvsd.intensity_scale)
