@@ -53,9 +53,9 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from cvsd_model.data.augment import beam_ids_from_elevation, random_point_dropout  # noqa: E402
-from cvsd_model.eval.metrics import auroc, finite_median, registration_errors, success_flags  # noqa: E402
-from cvsd_model.geometry import SUCCESS_THRESHOLDS, invert_transform, rotation_about_axis, transform_points  # noqa: E402
+from cvsd_model.data.augment import keep_every_nth_beam, random_point_dropout, random_yaw_offset  # noqa: E402
+from cvsd_model.eval.metrics import auroc, finite_median, registration_errors, success_flags, success_rates  # noqa: E402
+from cvsd_model.geometry import SUCCESS_THRESHOLDS, invert_transform, transform_points  # noqa: E402
 from cvsd_model.io import load_kitti_pairs, load_reference_pairs, read_points  # noqa: E402
 from cvsd_model.eval.report import write_markdown_section  # noqa: E402
 
@@ -75,7 +75,6 @@ GROUP_TITLES = {
 LOOSE_PREFIXES = ("pjlab_", "mlcc_")
 SPARSE_EVERY = 4
 DROP_RATIO = 0.25
-LABEL_THRESHOLD = SUCCESS_THRESHOLDS[1]   # success@1 m / 2 deg: the AUROC label and the target
 
 # Sensor of each cloud, by path prefix under ../shared/data: (beam count, sensor origin in the
 # cloud's frame). None beams: no rings (Livox non-repetitive scanning), no sparse variant.
@@ -132,15 +131,6 @@ class Case:
         return None if self.T_ref is None else self.T_ref @ invert_transform(self.offset)
 
 
-def random_offset(rng: np.random.Generator) -> np.ndarray:
-    """Up to 180 deg of yaw and 10 m of horizontal translation (as test/test_registration.py)."""
-    T = np.eye(4)
-    T[:3, :3] = rotation_about_axis([0, 0, 1], rng.uniform(-np.pi, np.pi))
-    direction = rng.uniform(-np.pi, np.pi)
-    T[:3, 3] = rng.uniform(0, 10) * np.array([np.cos(direction), np.sin(direction), 0.0])
-    return T
-
-
 def _key(text: str) -> int:
     return zlib.crc32(text.encode())
 
@@ -151,6 +141,11 @@ def sensor_of(data: Path, path: Path):
         if rel.startswith(prefix):
             return beams, origin
     raise KeyError(f"no sensor entry for {rel}")
+
+
+def has_beams(data: Path, *paths: Path) -> bool:
+    """Whether every cloud comes from a spinning sensor (a sparse variant exists)."""
+    return all(sensor_of(data, path)[0] is not None for path in paths)
 
 
 def build_cases(data: Path, offsets_per_pair: int, variants, seed: int, quick: bool,
@@ -176,9 +171,9 @@ def build_cases(data: Path, offsets_per_pair: int, variants, seed: int, quick: b
             T_ref = k.T_tgt_src
         group = "loose" if pair.name.startswith(LOOSE_PREFIXES) else "precise"
         for k_off in range(first_offset, first_offset + offsets_per_pair):
-            offset = random_offset(np.random.default_rng([seed, _key(pair.name), k_off]))
+            offset = random_yaw_offset(np.random.default_rng([seed, _key(pair.name), k_off]))
             for variant in variants:
-                if variant == "sparse" and (sensor_of(data, src)[0] is None or sensor_of(data, tgt)[0] is None):
+                if variant == "sparse" and not has_beams(data, src, tgt):
                     continue
                 cases.append(Case(f"{pair.name}/o{k_off}/{variant}", group, variant, pair.name,
                                   k_off, src, tgt, T_ref, offset))
@@ -189,9 +184,9 @@ def build_cases(data: Path, offsets_per_pair: int, variants, seed: int, quick: b
             if not (src.is_file() and tgt.is_file()):
                 continue
             name = f"negative:{Path(src_rel).parts[0]}-vs-{Path(tgt_rel).parts[0]}"
-            offset = random_offset(np.random.default_rng([seed, _key(name), 0]))
+            offset = random_yaw_offset(np.random.default_rng([seed, _key(name), 0]))
             for variant in variants:
-                if variant == "sparse" and (sensor_of(data, src)[0] is None or sensor_of(data, tgt)[0] is None):
+                if variant == "sparse" and not has_beams(data, src, tgt):
                     continue
                 cases.append(Case(f"{name}/o0/{variant}", "negative", variant, name, 0, src, tgt, None, offset))
     return cases
@@ -213,9 +208,7 @@ class Clouds:
     def sparse(self, path: Path) -> np.ndarray:
         if path not in self._sparse:
             beams, origin = sensor_of(self.data, path)
-            points = self.raw(path)
-            ids = beam_ids_from_elevation(points, beams, origin)
-            self._sparse[path] = points[ids % SPARSE_EVERY == 0]
+            self._sparse[path] = keep_every_nth_beam(self.raw(path), SPARSE_EVERY, beams, origin=origin)
         return self._sparse[path]
 
     def pair(self, case: Case) -> tuple[np.ndarray, np.ndarray]:
@@ -256,23 +249,12 @@ class Ours:
     def diagnose(self, source, target, T_gt, T_est) -> dict:
         """Post-hoc (untimed) stage attribution of a failure: how many of the top-K
         correspondences are consistent with the reference pose vs with the estimate."""
-        import torch
-        from cvsd_model.matching import cosine_similarity, mutual_nearest_neighbours, nearest_neighbours, select_top_k
-        cfg = self.reg.config
-        with torch.inference_mode():
-            src, tgt = self.reg.describe(source), self.reg.describe(target)
-            sim = cosine_similarity(src.features, tgt.features)
-            pairs = mutual_nearest_neighbours(sim) if cfg.matching.mutual else nearest_neighbours(sim)
-            num_mutual = int(pairs[0].shape[0])
-            if num_mutual < 3 and cfg.matching.mutual:
-                pairs = nearest_neighbours(sim)
-            weights = self.reg.backend.correspondence_weights(src, tgt, *pairs)
-            corr = select_top_k(*pairs, sim[pairs], weights, cfg.matching.top_k)
-            ps = src.points[corr.source_index].double().numpy()
-            pt = tgt.points[corr.target_index].double().numpy()
-        delta = cfg.ransac.inlier_threshold
-        out = {"num_mutual": num_mutual, "top_k": len(corr),
-               "n_superpoints": [int(src.points.shape[0]), int(tgt.points.shape[0])]}
+        src, tgt = self.reg.describe(source), self.reg.describe(target)
+        corr = self.reg.match(src, tgt)
+        ps = src.points[corr.source_index].double().numpy()
+        pt = tgt.points[corr.target_index].double().numpy()
+        delta = self.reg.config.ransac.inlier_threshold
+        out = {"top_k": len(corr), "n_superpoints": [int(src.points.shape[0]), int(tgt.points.shape[0])]}
         for label, T in (("ref", T_gt), ("est", T_est)):
             res = np.linalg.norm(transform_points(T, ps) - pt, axis=1)
             out[f"support_{label}"] = int((res < delta).sum())
@@ -297,8 +279,6 @@ class Open3DRansac:
         self.feature = o3d.geometry.KDTreeSearchParamHybrid(radius=fp.feature_radius, max_nn=fp.feature_max_nn)
         self.distance = 1.5 * self.voxel   # Open3D's global-registration recipe
         o3d.utility.random.seed(0)
-        self.settings = {"voxel_m": self.voxel, "normal_radius_m": fp.normal_radius,
-                         "feature_radius_m": fp.feature_radius, "distance_threshold_m": self.distance}
 
     def _prepare(self, points):
         o3d = self.o3d
@@ -394,7 +374,7 @@ def run_one(method, case: Case, source, target) -> dict:
             row[k] = out[k]
     if out.get("extra"):
         row["extra"] = dict(out["extra"])
-    if isinstance(method, Ours) and T_gt is not None and out.get("T") is not None and not row["success_1m_2deg"]:
+    if method.key == "ours" and T_gt is not None and out.get("T") is not None and not row["success_1m_2deg"]:
         try:
             row["extra"]["diagnosis"] = method.diagnose(source, target, T_gt, out["T"])
         except Exception as exc:  # diagnostics must never break the benchmark
@@ -446,17 +426,16 @@ def warm_up(methods, clouds: Clouds, cases: list[Case]):
             traceback.print_exc()
 
 
-def run_benchmark(args, cases: list[Case], csv_path: Path) -> list[dict]:
+def run_benchmark(args, cases: list[Case], csv_path: Path) -> None:
+    """Runs every (case, method) not already in the CSV (with --resume) and appends its row."""
     from tqdm import tqdm
-    done: dict[tuple[str, str], dict] = {}
+    done: set[tuple[str, str]] = set()
     if args.resume and csv_path.is_file():
-        for row in read_rows(csv_path):
-            done[(row["case_id"], row["method"])] = row
+        done = {(row["case_id"], row["method"]) for row in read_rows(csv_path)}
     methods = make_methods(args.methods, args.overrides, args.alt_overrides)
     clouds = Clouds(args.data, args.seed)
     warm_up(methods, clouds, cases)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
-    rows = []
     append = args.resume and csv_path.is_file()
     with csv_path.open("a" if append else "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=CSV_FIELDS)
@@ -470,17 +449,12 @@ def run_benchmark(args, cases: list[Case], csv_path: Path) -> list[dict]:
             names = names[index % len(names):] + names[: index % len(names)]  # rotate the order
             for name in names:
                 if (case.case_id, name) in done:
-                    rows.append(done[(case.case_id, name)])
                     continue
                 row = run_one(methods[name], case, source, target)
                 write_row(writer, handle, row)
-                rows.append(row)
-            for key in ("ours", "ours_alt"):
-                ours = next((r for r in rows[::-1] if r["case_id"] == case.case_id and r["method"] == key), None)
-                if ours is not None and case.group != "negative":
-                    tqdm.write(f"{case.case_id:55s} {key} rte {ours['rte_m']:.3f} rre {ours['rre_deg']:.3f} "
-                               f"conf {float(ours['score'] or 0):.2f} t {ours['time_s']:.1f}s")
-    return rows
+                if name in ("ours", "ours_alt") and case.group != "negative":
+                    tqdm.write(f"{case.case_id:55s} {name} rte {row['rte_m']:.3f} rre {row['rre_deg']:.3f} "
+                               f"conf {float(row['score'] or 0):.2f} t {row['time_s']:.1f}s")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -512,8 +486,7 @@ def summarize(rows: list[dict]) -> dict:
                 rre = np.array([r["rre_deg"] for r in sel], dtype=float)
                 stats[(group, variant, method)] = {
                     "n": len(sel),
-                    "sr": [float(np.mean(success_flags(rte, rre, t, d))) for t, d in SUCCESS_THRESHOLDS],
-                    "successes_1_2": int(success_flags(rte, rre, *LABEL_THRESHOLD).sum()),
+                    "sr": success_rates(rte, rre),
                     "median_rte": finite_median(rte), "median_rre": finite_median(rre),
                     "median_time": float(np.median([r["time_s"] for r in sel])),
                     "errors": sum(1 for r in sel if r.get("error")),
@@ -522,32 +495,24 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def confidence_stats(rows: list[dict]) -> dict:
-    from sklearn.metrics import roc_auc_score
     out = {}
     for method in METHODS:
-        sel = [r for r in rows if r["method"] == method and not r.get("error")]
+        sel = [r for r in rows if r["method"] == method]
         if not sel:
             continue
-        scores = np.array([float(r["score"]) for r in sel])
+        # A run that raised has no score: it ranks below every scored case (it is a failure).
+        scores = np.array([-math.inf if r.get("error") else float(r["score"]) for r in sel])
         labels = np.array([bool(r["success_1m_2deg"]) for r in sel])
-        entry = {"n": len(sel), "n_success": int(labels.sum()), "n_failure": int((~labels).sum()),
-                 "n_negative": sum(1 for r in sel if r["group"] == "negative")}
-        if labels.all() or not labels.any():
-            entry["auroc"] = math.nan
-        else:
-            entry["auroc"] = float(roc_auc_score(labels, scores))
-            assert abs(entry["auroc"] - auroc(scores, labels)) < 1e-9
         precise = np.array([r["group"] in ("precise", "negative") for r in sel])
-        entry["auroc_precise_and_negatives"] = (
-            float(roc_auc_score(labels[precise], scores[precise]))
-            if 0 < labels[precise].sum() < precise.sum() else math.nan)
+        entry = {"n": len(sel), "n_success": int(labels.sum()), "n_failure": int((~labels).sum()),
+                 "n_negative": sum(1 for r in sel if r["group"] == "negative"),
+                 "auroc": auroc(scores, labels),   # NaN when one class is missing
+                 "auroc_precise_and_negatives": auroc(scores[precise], labels[precise])}
         if method in ("ours", "ours_alt"):
-            inl = np.array([float(r["num_inliers"]) if r["num_inliers"] not in ("", None) else math.nan
-                            for r in sel])
+            inl = np.array([r["num_inliers"] for r in sel], dtype=float)
             entry["inliers_success"] = inl[labels]
             entry["inliers_failure"] = inl[~labels]
             entry["scores"], entry["labels"] = scores, labels
-            entry["groups"] = [r["group"] for r in sel]
         out[method] = entry
     return out
 
@@ -593,7 +558,7 @@ def check_targets(stats, conf, rows, me="ours") -> list[tuple[str, bool | None, 
 
 def render_markdown(rows, stats, conf, targets, meta) -> str:
     lines = []
-    lines.append(f"Command: `{meta['command']}`  ")
+    lines.append(f"Command: {meta['command']}  ")
     lines.append(f"Date: {meta['date']}. Machine: {meta['machine']}  ")
     lines.append(f"Versions: {meta['versions']}  ")
     lines.append(f"Per-case results: `{meta['csv']}`; figure: `{meta['figure']}`.")
@@ -632,11 +597,13 @@ def render_markdown(rows, stats, conf, targets, meta) -> str:
     lines.append("")
     if "ours" in conf:
         c = conf["ours"]
+        negatives = (f", and {c['n_negative']} negative cases of unrelated scans, which count as failures"
+                     if c["n_negative"] else "; no negative cases in this run")
         lines.append(f"AUROC of this project's `confidence` for success vs failure, label = success at "
-                     f"1 m / 2 deg, over all {c['n']} cases (precise + loose groups, all variants, and "
-                     f"{c['n_negative']} negative cases of unrelated scans, which count as failures): "
+                     f"1 m / 2 deg, over all {c['n']} cases (precise + loose groups, all variants{negatives}): "
                      f"**{_fmt(c['auroc'])}** ({c['n_success']} successes, {c['n_failure']} failures). "
-                     f"Precise group + negatives only: {_fmt(c['auroc_precise_and_negatives'])}.")
+                     f"Precise group{' + negatives' if c['n_negative'] else ''} only: "
+                     f"{_fmt(c['auroc_precise_and_negatives'])}.")
         lines.append("")
         lines.append(f"LGR inliers (`num_inliers`) of ours, min / 5 % / median / 95 % / max: successes "
                      f"{_quantiles(c['inliers_success'])}; failures {_quantiles(c['inliers_failure'])} "
@@ -656,8 +623,8 @@ def render_markdown(rows, stats, conf, targets, meta) -> str:
         for r in fails:
             d = (r.get("extra") or {}).get("diagnosis", {})
             lines.append(f"| {r['case_id']} | {_fmt(r['rte_m'], 2)} | {_fmt(r['rre_deg'], 1)} | "
-                         f"{_fmt(float(r['score']) if r['score'] not in ('', None) else math.nan, 2)} | "
-                         f"{r['num_inliers']} | {d.get('support_ref', '-')} / {d.get('support_est', '-')} | "
+                         f"{_fmt(r['score'], 2)} | "
+                         f"{_fmt(r['num_inliers'], 0)} | {d.get('support_ref', '-')} / {d.get('support_est', '-')} | "
                          f"{d.get('stage', r.get('error') or '-')} |")
     if "ours_alt" in conf:
         c = conf["ours_alt"]
@@ -670,7 +637,7 @@ def render_markdown(rows, stats, conf, targets, meta) -> str:
         lines.append("")
         lines.append("Its failures at 1 m / 2 deg: " + (", ".join(
             f"{r['case_id']} (RTE {_fmt(r['rte_m'], 2)} m, RRE {_fmt(r['rre_deg'], 1)} deg, conf "
-            f"{_fmt(float(r['score']) if r['score'] not in ('', None) else math.nan, 2)})" for r in alt_fails) or "none") + ".")
+            f"{_fmt(r['score'], 2)})" for r in alt_fails) or "none") + ".")
     peer_errors = [r for r in rows if r["method"] not in ("ours", "ours_alt") and r.get("error")]
     if peer_errors:
         lines.append("")
@@ -771,9 +738,10 @@ def describe_run(args, command: str) -> dict:
         "command": command,
         "date": datetime.date.today().isoformat(),
         "started": datetime.datetime.now().isoformat(timespec="seconds"),
-        "machine": (f"{platform.machine()} Linux, {os.cpu_count()} CPU cores shared with other engineers' "
-                    f"jobs (timings noisy; all methods measured in the same run, interleaved per case, "
-                    f"order rotated), no GPU; torch threads {torch.get_num_threads()}."),
+        "machine": (f"{platform.machine()} Linux, {os.cpu_count()} CPU cores (all methods measured in the "
+                    f"same run, interleaved per case, order rotated; see the load averages), "
+                    f"{'GPU ' + torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'no GPU'}; "
+                    f"torch threads {torch.get_num_threads()}."),
         "load_average_start": [round(x, 2) for x in os.getloadavg()],
         "versions": (f"Python {platform.python_version()}, torch {torch.__version__}, open3d "
                      f"{open3d.__version__}, kiss-matcher {kiss_version}."),
@@ -790,7 +758,9 @@ def main(argv=None):
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--offsets-per-pair", type=int, default=2)
     parser.add_argument("--variants", default=",".join(VARIANTS))
-    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--methods", default="ours,open3d,kiss",
+                        help="comma-separated subset of " + ", ".join(METHODS) + " (ours_alt is added by "
+                             "--alt-set / --alt-config)")
     parser.add_argument("--quick", action="store_true", help="a few pairs, one offset, two negatives")
     parser.add_argument("--no-negatives", action="store_true")
     parser.add_argument("--seed", type=int, default=2026)
@@ -824,7 +794,11 @@ def main(argv=None):
     args.alt_label = None
     if args.alt_config is not None:
         import yaml
-        from cvsd_model.config import flatten
+        from cvsd_model.config import ConfigError, flatten, load_config
+        try:
+            load_config(args.alt_config)  # the same checks as everywhere: unknown keys, types, values
+        except ConfigError as exc:
+            parser.error(f"--alt-config: {exc}")
         partial = yaml.safe_load(args.alt_config.read_text()) or {}
         args.alt_overrides = {**flatten(partial), **args.alt_overrides}
         args.alt_label = f"CVSD-Reg with `{os.path.relpath(args.alt_config.resolve(), REPO)}`"
@@ -864,7 +838,7 @@ def main(argv=None):
     else:
         csv_path.parent.mkdir(parents=True, exist_ok=True)
         meta_path.write_text(json.dumps(run_meta, indent=1) + "\n")
-        rows = run_benchmark(args, cases, csv_path)
+        run_benchmark(args, cases, csv_path)
         run_meta["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
         run_meta["finished"] = datetime.datetime.now().isoformat(timespec="seconds")
         meta_path.write_text(json.dumps(run_meta, indent=1) + "\n")
@@ -875,9 +849,9 @@ def main(argv=None):
     from cvsd_model.config import load_config
     cfg = load_config(**args.overrides)
     peer_cfg = load_config()
-    command = run_meta.get("command", this_command)
-    if args.from_csv:  # rendered as `run command` (report regenerated with `this command`)
-        command += f"` (report regenerated with `{this_command}"
+    command = f"`{run_meta.get('command', this_command)}`"
+    if args.from_csv:
+        command += f" (report regenerated with `{this_command}`)"
     load = ""
     if "load_average_start" in run_meta:
         load = (f" Load average (1/5/15 min) at start {run_meta['load_average_start']}"

@@ -23,6 +23,7 @@ from cvsd_model.config import RegistrationConfig, load_config
 from cvsd_model.descriptors.base import Descriptors, make_backend
 from cvsd_model.estimation import local_geometric_refinement, overlap_fraction, ransac_3pt
 from cvsd_model.matching import (
+    Correspondences,
     cosine_similarity,
     expand_to_patches,
     mutual_nearest_neighbours,
@@ -103,12 +104,7 @@ class Registrator:
 
         with torch.inference_mode():
             t0 = time.perf_counter()
-            similarity = cosine_similarity(src.features, tgt.features)
-            pairs = mutual_nearest_neighbours(similarity) if cfg.matching.mutual else nearest_neighbours(similarity)
-            if pairs[0].shape[0] < 3 and cfg.matching.mutual:
-                pairs = nearest_neighbours(similarity)  # too few mutual matches to fit a pose at all
-            weights = self.backend.correspondence_weights(src, tgt, *pairs)
-            corr = select_top_k(*pairs, similarity[pairs], weights, cfg.matching.top_k)
+            corr = self.match(src, tgt)
             src_xyz = src.points[corr.source_index].to(torch.float64)
             tgt_xyz = tgt.points[corr.target_index].to(torch.float64)
             scores = corr.score.to(torch.float64)
@@ -164,6 +160,17 @@ class Registrator:
             inlier_source_points=src_xyz[mask].cpu().numpy(),
             inlier_target_points=tgt_xyz[mask].cpu().numpy(),
         )
+
+    def match(self, src: Descriptors, tgt: Descriptors) -> Correspondences:
+        """The top-K superpoint correspondences by s = ReLU(C) * w that RANSAC receives."""
+        cfg = self.config.matching
+        with torch.inference_mode():
+            similarity = cosine_similarity(src.features, tgt.features)
+            pairs = mutual_nearest_neighbours(similarity) if cfg.mutual else nearest_neighbours(similarity)
+            if pairs[0].shape[0] < 3 and cfg.mutual:
+                pairs = nearest_neighbours(similarity)  # too few mutual matches to fit a pose at all
+            weights = self.backend.correspondence_weights(src, tgt, *pairs)
+            return select_top_k(*pairs, similarity[pairs], weights, cfg.top_k)
 
     def _described(self, cloud, label: str, timings: dict[str, float]) -> Descriptors:
         if isinstance(cloud, Descriptors):

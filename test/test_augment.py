@@ -136,3 +136,19 @@ def test_beam_ids_agree_with_the_nuscenes_ring_channel(shared_data):
     # (far returns) are recovered exactly.
     assert (ids == ring).mean() > 0.8
     assert (ids[ring >= 13] == ring[ring >= 13]).mean() > 0.99
+
+
+def test_random_yaw_offset_is_a_planar_motion_within_bounds():
+    from cvsd_model.data.augment import random_yaw_offset
+    rng = np.random.default_rng(5)
+    yaws, lengths = [], []
+    for _ in range(400):
+        T = random_yaw_offset(rng, max_translation_m=10.0)
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(T[2, :3], [0.0, 0.0, 1.0], atol=1e-12)  # rotation about z only
+        assert T[2, 3] == 0.0 and np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0])
+        yaws.append(np.arctan2(T[1, 0], T[0, 0]))
+        lengths.append(np.hypot(T[0, 3], T[1, 3]))
+    # the whole +-180 deg and 0-10 m ranges are used, nothing beyond
+    assert max(lengths) <= 10.0 and min(lengths) < 0.5 and max(lengths) > 9.5
+    assert min(yaws) < -3.0 and max(yaws) > 3.0

@@ -7,18 +7,10 @@ import numpy as np
 import pytest
 
 from cvsd_model.config import ConfigError, load_config
+from cvsd_model.data.augment import random_yaw_offset
 from cvsd_model.geometry import invert_transform, relative_errors, rotation_about_axis, transform_points
 from cvsd_model.io import load_kitti_pairs, load_reference_pairs, read_points, write_points
 from cvsd_model.registration import Registrator, register
-
-
-def random_offset(rng) -> np.ndarray:
-    """Up to 180 deg of yaw and 10 m of horizontal translation (the issue's unknown offset)."""
-    T = np.eye(4)
-    T[:3, :3] = rotation_about_axis([0, 0, 1], rng.uniform(-np.pi, np.pi))
-    direction = rng.uniform(-np.pi, np.pi)
-    T[:3, 3] = rng.uniform(0, 10) * np.array([np.cos(direction), np.sin(direction), 0.0])
-    return T
 
 
 def real_cases(shared_data):
@@ -44,7 +36,7 @@ def test_real_pairs_register_under_large_offsets(shared_data, registrator):
     rng = np.random.default_rng(2026)
     failures = []
     for name, src_path, tgt_path, T_ref in real_cases(shared_data):
-        offset = random_offset(rng)
+        offset = random_yaw_offset(rng)
         source = transform_points(offset, read_points(src_path))
         target = read_points(tgt_path)
         result = registrator.register(source, target)
@@ -182,7 +174,7 @@ def test_fpfh_recipe_registers_livox_mid100(shared_data):
     target_desc = registrator.describe(target)
     rng = np.random.default_rng(16)
     for _ in range(4):
-        offset = random_offset(rng)
+        offset = random_yaw_offset(rng)
         result = registrator.register(transform_points(offset, source), target_desc)
         rte, rre = relative_errors(result.transform, pair.T_tgt_src @ invert_transform(offset))
         assert rte < 1.0 and rre < 2.0, f"RTE {rte:.2f} m, RRE {rre:.2f} deg"

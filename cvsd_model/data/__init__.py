@@ -5,6 +5,7 @@ from cvsd_model.data.augment import (
     keep_every_nth_beam,
     point_dropout,
     random_point_dropout,
+    random_yaw_offset,
 )
 
 __all__ = [
@@ -13,4 +14,5 @@ __all__ = [
     "keep_every_nth_beam",
     "point_dropout",
     "random_point_dropout",
+    "random_yaw_offset",
 ]

@@ -1,4 +1,5 @@
-"""Point-cloud augmentations: beam thinning, random point dropout, density-aware dropout.
+"""Point-cloud augmentations: beam thinning, random point dropout, density-aware dropout, and
+the random planar offset of the registration protocol.
 
 All functions take ``(N, C)`` numpy arrays with x, y, z in the first three columns (extra
 columns such as intensity are carried along) and return a subset of the rows **in their
@@ -24,6 +25,7 @@ __all__ = [
     "keep_every_nth_beam",
     "random_point_dropout",
     "point_dropout",
+    "random_yaw_offset",
 ]
 
 # Histogram resolution of the clustering: bins per average beam spacing. Fine enough to
@@ -198,3 +200,16 @@ def point_dropout(points, p_apply: float = 0.5, rho_min: float = 0.25, n_min: in
     rho = rng.uniform(rho_min, 1.0)
     keep = max(int(n_min), math.floor(rho * array.shape[0]))
     return _random_subset(array, keep, rng)
+
+
+def random_yaw_offset(rng: np.random.Generator, max_translation_m: float = 10.0) -> np.ndarray:
+    """The unknown initial offset of the registration protocol (tests, bench/registration.py):
+    yaw uniform in +-180 deg and a horizontal translation of uniform length in [0, max] along a
+    uniform direction. Returns a 4x4 float64 transform."""
+    from cvsd_model.geometry import rotation_about_axis
+
+    T = np.eye(4)
+    T[:3, :3] = rotation_about_axis([0, 0, 1], rng.uniform(-np.pi, np.pi))
+    direction = rng.uniform(-np.pi, np.pi)
+    T[:3, 3] = rng.uniform(0, max_translation_m) * np.array([math.cos(direction), math.sin(direction), 0.0])
+    return T
