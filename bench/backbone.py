@@ -10,12 +10,17 @@ and voxels per second, peak RSS of the process and the part the forward adds on 
 loaded model, and the parameter count. With CUDA available the same runs are added on the GPU
 (peak = torch.cuda.max_memory_allocated). A full registration with the cvsd backend (KITTI
 000000 -> 000001, both scans encoded, the paper's RANSAC + LGR recipe) is timed as well.
+`--profile` instead measures where the time goes on the KITTI scan (torch.profiler, 1 thread,
+float32 vs bfloat16) and how close the bfloat16 descriptors are to the float32 ones; it is
+stored under "profile" in the results file and rendered below the tables.
 
 Weights are randomly initialised (the network is UNTRAINED): timing and memory do not depend
 on the weight values, only on the architecture and the scan.
 
     .venv/bin/python bench/backbone.py                       # all, rewrites the Backbone section of docs/benchmarks.md
     .venv/bin/python bench/backbone.py --scans kitti --threads 2 --precisions float32 --no-write
+    .venv/bin/python bench/backbone.py --profile                  # profile only (no timing rows)
+    .venv/bin/python bench/backbone.py --from-json                # re-render from bench/results/backbone.json
 """
 from __future__ import annotations
 
@@ -58,18 +63,35 @@ def _peak_rss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
 
 
+def environment() -> dict:
+    """What a worker records about the machine it ran on (stored in every row)."""
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as handle:
+            cpu = next((line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"cpu": cpu, "cpu_count": os.cpu_count(), "system": platform.system(), "torch": torch.__version__,
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}
+
+
 def worker_encode(spec: dict) -> dict:
     import torch
 
+    from cvsd_model.descriptors.cvsd import resolve_precision
     from cvsd_model.io import read_points
     from cvsd_model.network import CvsdNetwork
 
     torch.set_num_threads(spec["threads"])
     device = torch.device(spec["device"])
+    # What the cvsd backend runs for this cvsd.precision ("auto" -> bfloat16 or float32 on this device).
+    precision = resolve_precision(spec["precision"], device)
     torch.manual_seed(0)
     network = CvsdNetwork().eval().to(device)
     points = torch.from_numpy(read_points(spec["path"])).to(device)
-    use_bf16 = spec["precision"] == "bfloat16"
+    use_bf16 = precision == "bfloat16"
 
     def forward():
         with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
@@ -91,6 +113,9 @@ def worker_encode(spec: dict) -> dict:
         cpus.append(time.process_time() - c0)
     result = {
         **spec,
+        "precision": precision,
+        **({"requested_precision": spec["precision"]} if precision != spec["precision"] else {}),
+        "environment": environment(),
         "points": int(points.shape[0]),
         "voxels": out.voxels.num_voxels,
         "wall_s": walls,
@@ -107,12 +132,10 @@ def worker_encode(spec: dict) -> dict:
 
 
 def worker_registration(spec: dict) -> dict:
-    import dataclasses
-
     import torch
 
     from cvsd_model.checkpoint import save_checkpoint
-    from cvsd_model.config import CvsdConfig, load_config
+    from cvsd_model.config import load_config
     from cvsd_model.io import read_points
     from cvsd_model.network import CvsdNetwork
     from cvsd_model.registration import Registrator
@@ -121,13 +144,9 @@ def worker_registration(spec: dict) -> dict:
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = save_checkpoint(CvsdNetwork(), Path(tmp) / "untrained", stage="init")
-        overrides = {"backend": "cvsd", "device": spec["device"], "cvsd.checkpoint": str(checkpoint)}
-        has_precision = "precision" in {f.name for f in dataclasses.fields(CvsdConfig)}
-        if has_precision:
-            overrides["cvsd.precision"] = spec["precision"]
-        registrator = Registrator(load_config(**overrides))
-        if not has_precision:  # the config does not carry the key yet: set it on the backend
-            registrator.backend.precision = spec["precision"]
+        registrator = Registrator(load_config(backend="cvsd", device=spec["device"], **{
+            "cvsd.checkpoint": str(checkpoint), "cvsd.precision": spec["precision"]}))
+        precision = registrator.backend.precision  # resolved ("auto" -> what this device runs)
         source = read_points(spec["source"])
         target = read_points(spec["target"])
         registrator.register(source, target)  # warm-up
@@ -136,7 +155,91 @@ def worker_registration(spec: dict) -> dict:
             t0 = time.perf_counter()
             result = registrator.register(source, target)
             runs.append({"wall_s": time.perf_counter() - t0, "timings": result.timings})
-    return {**spec, "runs": runs, "peak_rss": _peak_rss_bytes()}
+    return {**spec, "precision": precision,
+            **({"requested_precision": spec["precision"]} if precision != spec["precision"] else {}),
+            "environment": environment(), "runs": runs, "peak_rss": _peak_rss_bytes()}
+
+
+#: Op groups of the profile, by op-name substring: an op belongs to the first group that its own
+#: name or the name of an op that (transitively) called it matches; everything else is "other".
+PROFILE_GROUPS = (
+    ("attention", ("scaled_dot_product_attention",)),
+    ("linear/matmul", ("linear", "matmul", "addmm", "aten::mm", "bmm")),
+    ("gathers/scatters", ("index_select", "index_add", "index_copy", "scatter", "gather")),
+)
+
+
+def _profile_groups(events) -> tuple[dict, list]:
+    """Self-CPU seconds per PROFILE_GROUPS group (plus "other") and the top ops by self-CPU time."""
+    groups = {name: 0.0 for name, _ in PROFILE_GROUPS}
+    groups["other"] = 0.0
+    per_op: dict[str, float] = {}
+    for event in events:
+        seconds = event.self_cpu_time_total / 1e6  # microseconds
+        per_op[event.name] = per_op.get(event.name, 0.0) + seconds
+        names, parent = [event.name], event.cpu_parent
+        while parent is not None:
+            names.append(parent.name)
+            parent = parent.cpu_parent
+        group = next((g for g, keys in PROFILE_GROUPS if any(k in n for n in names for k in keys)), "other")
+        groups[group] += seconds
+    top = sorted(per_op.items(), key=lambda item: -item[1])[:12]
+    return groups, [[name, seconds] for name, seconds in top]
+
+
+def worker_profile(spec: dict) -> dict:
+    import torch
+    import torch.nn.functional as F
+    from torch.profiler import ProfilerActivity, profile
+
+    from cvsd_model.descriptors.cvsd import fast_bfloat16, resolve_precision
+    from cvsd_model.io import read_points
+    from cvsd_model.network import CvsdNetwork
+
+    torch.set_num_threads(spec["threads"])
+    device = torch.device("cpu")
+    torch.manual_seed(0)
+    network = CvsdNetwork().eval()
+    points = torch.from_numpy(read_points(spec["path"]))
+
+    def forward(bf16: bool):
+        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            return network(points)
+
+    # (a) one forward each (these also warm up the profiled forwards below).
+    outs, walls = {}, {}
+    for name, bf16 in (("float32", False), ("bfloat16", True)):
+        t0 = time.perf_counter()
+        outs[name] = forward(bf16)
+        walls[name] = time.perf_counter() - t0
+    a = F.normalize(outs["float32"].descriptors.float(), dim=1)
+    b = F.normalize(outs["bfloat16"].descriptors.float(), dim=1)
+    cosine = (a * b).sum(dim=1)
+    same_voxels = bool(torch.equal(outs["float32"].voxels.centroid, outs["bfloat16"].voxels.centroid))
+    # (b) torch.profiler over one more forward each.
+    profiles = {}
+    for name, bf16 in (("float32", False), ("bfloat16", True)):
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            t0 = time.perf_counter()
+            forward(bf16)
+            wall = time.perf_counter() - t0
+        events = prof.events()
+        groups, top = _profile_groups(events)
+        profiles[name] = {"self_cpu_s": sum(groups.values()), "groups_s": groups, "top_ops_s": top,
+                          "profiled_wall_s": wall, "unprofiled_wall_s": walls[name]}
+    return {
+        **spec,
+        "environment": environment(),
+        "points": int(points.shape[0]),
+        "voxels": outs["float32"].voxels.num_voxels,
+        "same_voxels": same_voxels,
+        "cosine_min": float(cosine.min()),
+        "cosine_mean": float(cosine.mean()),
+        "fast_bfloat16": fast_bfloat16(device),
+        "auto_precision": resolve_precision("auto", device),
+        "groups": {name: list(keys) for name, keys in PROFILE_GROUPS},
+        "profiles": profiles,
+    }
 
 
 def record_key(record: dict) -> tuple:
@@ -144,16 +247,36 @@ def record_key(record: dict) -> tuple:
     return (kind, record.get("scan", ""), record["device"], record["precision"], record["threads"])
 
 
-def load_results(path: Path) -> list[dict]:
+# The results file is a JSON list: one row per measured configuration, and at most one element
+# {"profile": {...}} (the latest --profile run), kept last.
+
+
+def _load_file(path: Path) -> list[dict]:
     return json.loads(path.read_text()) if path.is_file() else []
+
+
+def _write_file(path: Path, rows: list[dict], profile: dict | None) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(rows + ([{"profile": profile}] if profile else []), indent=1) + "\n")
+
+
+def load_results(path: Path) -> list[dict]:
+    return [r for r in _load_file(path) if "profile" not in r]
+
+
+def load_profile(path: Path) -> dict | None:
+    return next((r["profile"] for r in _load_file(path) if "profile" in r), None)
 
 
 def store_result(path: Path, record: dict) -> None:
     """Add `record` to the results file, replacing an earlier run of the same configuration."""
-    records = [r for r in load_results(path) if record_key(r) != record_key(record)]
-    records.append(record)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(records, indent=1) + "\n")
+    rows = [r for r in load_results(path) if record_key(r) != record_key(record)]
+    _write_file(path, rows + [record], load_profile(path))
+
+
+def store_profile(path: Path, profile: dict) -> None:
+    """Replace the profile in the results file, keeping its rows."""
+    _write_file(path, load_results(path), profile)
 
 
 def ordered(records: list[dict]) -> list[dict]:
@@ -174,38 +297,122 @@ def wait_for_quiet(max_load: float | None, patience: float) -> float:
 
 def run_worker(kind: str, spec: dict, timeout: float) -> dict:
     command = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, json.dumps(spec)]
-    proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=worker_env())
+    try:
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    except subprocess.TimeoutExpired:
+        return {**spec, "error": f"timeout after {timeout:.0f} s"}
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
         return {**spec, "error": tail[0]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def worker_env() -> dict:
-    # The workers inherit the environment as is. OMP_WAIT_POLICY matters on this shared CPU:
-    # libgomp's default (threads spin while waiting) is fastest on an otherwise idle machine,
-    # but with other jobs running a spinning thread holds a core its partner needs and a
-    # 2-thread forward ran 3-10x slower; PASSIVE avoids that and costs ~30% on an idle machine.
-    return dict(os.environ)
+def measure(kind: str, spec: dict, label: str, summary, args, command: str) -> None:
+    """Run one configuration in a fresh worker, store its row and print a one-line summary."""
+    spec["load"] = wait_for_quiet(args.max_load, args.patience)
+    result = run_worker(kind, spec, args.timeout)
+    result["date"] = time.strftime("%Y-%m-%d %H:%M")
+    result["command"] = command
+    store_result(args.results, result)
+    print(f"[{kind}] {label}: {result.get('error') or summary(result)}", flush=True)
+
+
+def registration_run(record: dict) -> dict:
+    """The median_low timed run of a registration row: its total and its stages are reported."""
+    walls = [run["wall_s"] for run in record["runs"]]
+    return record["runs"][walls.index(statistics.median_low(walls))]
+
+
+def distinct(values) -> str:
+    return "/".join(str(v) for v in sorted(set(values)))
+
+
+def describe_machine(records: list[dict]) -> str:
+    """What the rows record about the machine(s) they were measured on, nothing more."""
+    parts = []
+    envs = {}
+    for r in records:
+        if "environment" in r:
+            envs.setdefault(json.dumps(r["environment"], sort_keys=True), []).append(r)
+    for key, rows in envs.items():
+        env = json.loads(key)
+        omp = env.get("omp_wait_policy") or "unset (libgomp default)"
+        parts.append(f"{len(rows)} row(s): {env.get('cpu')}, {env.get('cpu_count')} CPU cores, "
+                     f"{env.get('system')}, torch {env.get('torch')}, OMP_WAIT_POLICY={omp}")
+    bare = [r for r in records if "environment" not in r]
+    if bare:
+        dates = ", ".join(sorted({r.get("date", "?")[:10] for r in bare}))
+        parts.append(f"{len(bare)} row(s) (measured {dates}) do not record the machine beyond device, "
+                     f"thread count and load")
+    gpus = sorted({r["gpu_name"] for r in records if "gpu_name" in r})
+    devices = distinct(r["device"] for r in records)
+    return (f"Machine as recorded in the rows: " + "; ".join(parts) + f". Devices measured: {devices}"
+            + (f" ({', '.join(gpus)})" if gpus else "") + ".")
+
+
+def profile_paragraph(profile: dict) -> str:
+    env = profile.get("environment", {})
+    omp = env.get("omp_wait_policy") or "unset (libgomp default)"
+
+    def split(name: str, label: str) -> str:
+        p = profile["profiles"][name]
+        total = p["self_cpu_s"]
+        shares = ", ".join(f"{group} {seconds:.2f} s ({100 * seconds / total:.0f}%)"
+                           for group, seconds in p["groups_s"].items())
+        return f"{label}: {total:.2f} s in all, {shares}"
+
+    f32, b16 = profile["profiles"]["float32"], profile["profiles"]["bfloat16"]
+    ratios = ", ".join(f"{group} {seconds / b16['groups_s'][group]:.1f}x"
+                       for group, seconds in f32["groups_s"].items() if b16["groups_s"].get(group))
+    ratios += f", all {f32['self_cpu_s'] / b16['self_cpu_s']:.1f}x"
+
+    fast = profile["fast_bfloat16"]
+    return (
+        f"Where the time goes (`{profile['command']}`, {profile['date']}; {SCANS[profile['scan']][1]}, "
+        f"{profile['points']:,} points, {profile['voxels']:,} voxels, {profile['threads']} thread, random weights "
+        f"(torch.manual_seed(0)), load {profile['load']:.1f} at the start; {env.get('cpu', '?')}, torch "
+        f"{env.get('torch', '?')}, OMP_WAIT_POLICY={omp}): torch.profiler (CPU) over one forward per precision "
+        f"after one unprofiled forward each, self-CPU time grouped by op name — an op counts toward the first "
+        f"group that its name or the name of an op calling it contains (attention: "
+        f"`scaled_dot_product_attention` and what it calls; linear/matmul: `linear`, `matmul`, `addmm`, "
+        f"`aten::mm`, `bmm`, which include the sparse convolutions' per-offset `mm`; gathers/scatters: "
+        f"`index_select`, `index_add`, `index_copy`, `scatter`, `gather`, which include the sparse "
+        f"convolutions' gathers and scatters and the attention's patch gathers). "
+        f"{split('float32', 'float32')}; {split('bfloat16', 'bfloat16 (`torch.autocast`)')}; "
+        f"float32 / bfloat16 time per group: {ratios}. "
+        f"bfloat16 vs float32 descriptors, per voxel, both L2-normalised"
+        f"{'' if profile['same_voxels'] else ' (WARNING: the two runs made different voxels)'}: cosine min "
+        f"{profile['cosine_min']:.4f}, mean {profile['cosine_mean']:.5f}. "
+        f"`fast_bfloat16(cpu)` is {fast} on this machine, so `cvsd.precision: auto` (the default) resolves to "
+        f"{profile['auto_precision']} here. Raw numbers (and the top ops): `\"profile\"` in "
+        f"`bench/results/backbone.json`."
+    )
 
 
 def gib(n: float) -> float:
     return n / 2 ** 30
 
 
-def report(encode: list[dict], registration: list[dict], meta: dict) -> str:
+def report(encode: list[dict], registration: list[dict], meta: dict, profile: dict | None = None) -> str:
+    cores = {r["environment"]["cpu_count"] for r in encode + registration if "environment" in r}
+    if len(cores) == 1 and all("environment" in r for r in encode + registration):
+        n = cores.pop()
+        load_note = f"{n} cores: above ~{n - 1}, other jobs compete for them"
+    else:
+        load_note = "above about the number of cores minus one, other jobs compete for them"
     lines = [
         f"Commands: `{meta['command']}`; raw rows in `bench/results/backbone.json` (measured {meta['date']}; "
         f"a run replaces the rows of the configurations it measures). "
         f"{meta['machine']}",
         "",
         f"Network: the paper's PTv3 student (Table A1 + PTv3 defaults: encoder channels (32, 64, 128, 256, 512), "
-        f"depths (2, 2, 2, 6, 2), patch 1024, 0.1 m voxels) with the 128-d descriptor head: "
-        f"**{meta['parameters']:,} parameters**. Weights are random (untrained): time and memory depend on "
-        f"the architecture and the scan only. Each row is a fresh process: one warm-up forward, then "
-        f"{meta['repeats']} timed forwards (median, best in parentheses). \"load\" is the machine's 1-minute "
-        f"load average when the run started (2 cores: above ~1, other jobs compete for them; 2-thread runs "
-        f"suffer most, their threads wait for each other). CPU time is the process's (all its threads): with "
+        f"depths (2, 2, 2, 6, 2), patch 1024, 0.1 m voxels) with the 128-d descriptor head; the forward runs "
+        f"the backbone and the descriptor head. **{meta['parameters']:,} parameters**, counted over the whole "
+        f"`CvsdNetwork`: backbone, descriptor head and correspondence-confidence head. Weights are random "
+        f"(untrained): time and memory depend on the architecture and the scan only. Each row is a fresh "
+        f"process: one warm-up forward, then {meta['repeats']} timed forwards (median, best in parentheses). "
+        f"\"load\" is the machine's 1-minute load average when the run started ({load_note}; multi-thread "
+        f"runs suffer most, their threads wait for each other). CPU time is the process's (all its threads): with "
         f"one thread, wall time above CPU time is time the machine gave to other jobs. Peak memory: the "
         f"process's peak RSS (CPU) or `max_memory_allocated` (GPU); \"+forward\" is what the forward adds to "
         f"the loaded model.",
@@ -235,7 +442,9 @@ def report(encode: list[dict], registration: list[dict], meta: dict) -> str:
         lines += [
             "",
             "Full registration with the cvsd backend, KITTI 00 000000 -> 000001 (both scans encoded, M_inf = 2048 "
-            "FPS superpoints, top-512, RANSAC 20k, LGR 50; `Registrator.register`, median of the timed runs):",
+            "FPS superpoints, top-512, RANSAC 20k, LGR 50; `Registrator.register`; one warm-up registration, "
+            f"then {meta['registration_repeats']} timed; total and stages from the same run, the median_low "
+            "of the timed runs):",
             "",
             "| device | precision | threads | load | total [s] | encode source [s] | encode target [s] | match [s] "
             "| RANSAC [s] | LGR [s] | peak RSS [GiB] |",
@@ -246,24 +455,15 @@ def report(encode: list[dict], registration: list[dict], meta: dict) -> str:
                 lines.append(f"| {r['device']} | {r['precision']} | {r['threads']} | {r['load']:.1f} "
                              f"| error: {r['error']} | | | | | | |")
                 continue
-            walls = [run["wall_s"] for run in r["runs"]]
-            pick = r["runs"][walls.index(statistics.median_low(walls))]["timings"]
+            run = registration_run(r)
+            pick = run["timings"]
             lines.append(f"| {r['device']} | {r['precision']} | {r['threads']} | {r['load']:.1f} | "
-                         f"{statistics.median(walls):.2f} | "
+                         f"{run['wall_s']:.2f} | "
                          f"{pick.get('describe_source', 0):.2f} | {pick.get('describe_target', 0):.2f} | "
                          f"{pick.get('match', 0):.2f} | {pick.get('ransac', 0):.2f} | {pick.get('lgr', 0):.2f} | "
                          f"{gib(r['peak_rss']):.2f} |")
-    lines += [
-        "",
-        "Where the time goes (torch.profiler, KITTI scan, 1 thread, 2026-12-13): float32 ~8 s CPU, of which "
-        "serialized attention (`scaled_dot_product_attention`, 2.6 G softmax entries: every block attends "
-        "over 1024-voxel patches and the head dim is 16 at every stage) ~3.0 s, linear layers ~1.9 s, "
-        "sparse convolutions (stem + xCPE) ~1.1 s, gathers/scatters ~1.2 s, neighbour rulebooks ~0.2 s. "
-        "bfloat16 (`torch.autocast`; this CPU has AMX) makes the matmuls ~4x faster while the CPU attention "
-        "kernel gains little, so attention is ~half of the bfloat16 time. bfloat16 descriptors stay within "
-        "cosine 0.996 of float32 (mean 0.99994) on this scan. `cvsd.precision: auto` (the backend's "
-        "default) picks bfloat16 where the device has fast bfloat16 and float32 elsewhere.",
-    ]
+    if profile:
+        lines += ["", profile_paragraph(profile)]
     lines += ["", "#### Targets (issue 4)", ""]
     lines += targets(encode, registration)
     return "\n".join(lines)
@@ -288,7 +488,7 @@ def targets(encode: list[dict], registration: list[dict]) -> list[str]:
     out.append(verdict(kitti, lambda r: gib(r["peak_rss"]), TARGET_MEMORY_GIB,
                        f"peak memory < {TARGET_MEMORY_GIB:.0f} GiB [GiB, whole process]"))
     regs = [r for r in registration if r["device"] == "cpu" and "error" not in r]
-    out.append(verdict(regs, lambda r: statistics.median(run["wall_s"] for run in r["runs"]), TARGET_REGISTRATION_S,
+    out.append(verdict(regs, lambda r: registration_run(r)["wall_s"], TARGET_REGISTRATION_S,
                        f"full cvsd registration (both scans encoded) < {TARGET_REGISTRATION_S:.0f} s on this CPU [s]"))
     return out
 
@@ -313,12 +513,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", type=Path, default=REPO / "bench" / "results" / "backbone.json",
                         help="raw results; each run replaces the rows of the configurations it measured")
     parser.add_argument("--from-json", action="store_true", help="only re-report the results file")
+    parser.add_argument("--profile", action="store_true",
+                        help="only profile one float32 and one bfloat16 forward on the KITTI scan (1 thread) and "
+                             "compare their descriptors; stored under \"profile\" in the results file")
     parser.add_argument("--worker", nargs=2, metavar=("KIND", "SPEC"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
         kind, spec = args.worker[0], json.loads(args.worker[1])
-        result = worker_encode(spec) if kind == "encode" else worker_registration(spec)
+        workers = {"encode": worker_encode, "registration": worker_registration, "profile": worker_profile}
+        result = workers[kind](spec)
         print(json.dumps(result))
         return 0
 
@@ -330,6 +534,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"unknown scan {s!r}; choose from {', '.join(SCANS)}")
         if not (args.data / SCANS[s][0]).is_file():
             parser.error(f"scan not found: {args.data / SCANS[s][0]} (needs ../shared/data)")
+    if args.profile and not (args.data / SCANS["kitti"][0]).is_file():
+        parser.error(f"scan not found: {args.data / SCANS['kitti'][0]} (needs ../shared/data)")
     threads = [int(t) for t in args.threads.split(",") if t]
     precisions = [p for p in args.precisions.split(",") if p]
     devices = [("cpu", t) for t in threads]
@@ -337,25 +543,29 @@ def main(argv: list[str] | None = None) -> int:
         devices.append(("cuda", threads[-1]))
 
     command = "python bench/backbone.py" + "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
-    if args.from_json:
+    if args.profile:
+        spec = {"scan": "kitti", "path": str(args.data / SCANS["kitti"][0]), "threads": 1,
+                "load": wait_for_quiet(args.max_load, args.patience)}
+        result = run_worker("profile", spec, args.timeout)
+        if "error" in result:
+            print(f"[profile] error: {result['error']}", flush=True)
+            return 1
+        result["date"] = time.strftime("%Y-%m-%d %H:%M")
+        result["command"] = command
+        store_profile(args.results, result)
+        print(f"[profile] cosine min {result['cosine_min']:.4f} mean {result['cosine_mean']:.5f}; self-CPU "
+              + ", ".join(f"{name} {p['self_cpu_s']:.2f} s" for name, p in result["profiles"].items()), flush=True)
+    if args.from_json or args.profile:
         devices, scans = [], []
-    encode = []
     for device, t in devices:
         for precision in precisions:
             for scan in scans:
                 spec = {"scan": scan, "path": str(args.data / SCANS[scan][0]), "device": device,
                         "precision": precision, "threads": t, "repeats": args.repeats}
-                spec["load"] = wait_for_quiet(args.max_load, args.patience)
-                result = run_worker("encode", spec, args.timeout)
-                result["date"] = time.strftime("%Y-%m-%d %H:%M")
-                result["command"] = command
-                store_result(args.results, result)
-                encode.append(result)
-                shown = result.get("error") or f"{statistics.median(result['wall_s']):.2f} s, {result['voxels']} voxels"
-                print(f"[encode] {scan} {device} {precision} {t} thread(s): {shown}", flush=True)
+                measure("encode", spec, f"{scan} {device} {precision} {t} thread(s)",
+                        lambda r: f"{statistics.median(r['wall_s']):.2f} s, {r['voxels']} voxels", args, command)
 
-    registration = []
-    if not args.no_registration and not args.from_json:
+    if not args.no_registration:
         for device, t in devices:
             if device == "cpu" and t != max(threads):
                 continue  # registration at the machine's full thread count only
@@ -363,32 +573,24 @@ def main(argv: list[str] | None = None) -> int:
                 spec = {"source": str(args.data / REGISTRATION_PAIR[0]),
                         "target": str(args.data / REGISTRATION_PAIR[1]),
                         "device": device, "precision": precision, "threads": t, "repeats": max(1, args.repeats - 1)}
-                spec["load"] = wait_for_quiet(args.max_load, args.patience)
-                result = run_worker("registration", spec, args.timeout)
-                result["date"] = time.strftime("%Y-%m-%d %H:%M")
-                result["command"] = command
-                store_result(args.results, result)
-                registration.append(result)
-                shown = result.get("error") or f"{statistics.median(r['wall_s'] for r in result['runs']):.2f} s"
-                print(f"[registration] {device} {precision} {t} thread(s): {shown}", flush=True)
+                measure("registration", spec, f"{device} {precision} {t} thread(s)",
+                        lambda r: f"{registration_run(r)['wall_s']:.2f} s", args, command)
 
     # Report everything in the results file: this run's rows and earlier runs' other configurations.
     records = ordered(load_results(args.results))
     encode = [r for r in records if "scan" in r]
     registration = [r for r in records if "scan" not in r]
     parameters = next((r["parameters"] for r in encode if "parameters" in r), 0)
+    measured = [r for r in records if "error" not in r]
     meta = {
         "command": "`; `".join(dict.fromkeys(r.get("command", "?") for r in records)),
         "date": ", ".join(sorted({r.get("date", "?")[:10] for r in records})),
-        "machine": (f"{platform.processor() or platform.machine()} Linux, {os.cpu_count()} CPU cores "
-                    f"shared with other engineers' jobs (timings are noisy and pessimistic; see the load "
-                    f"column), torch {torch.__version__}, "
-                    f"OMP_WAIT_POLICY={worker_env().get('OMP_WAIT_POLICY', 'unset (libgomp default)')}"
-                    + (f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU") + "."),
+        "machine": describe_machine(records),
         "parameters": parameters,
-        "repeats": args.repeats,
+        "repeats": distinct(r["repeats"] for r in measured if "scan" in r) or "?",
+        "registration_repeats": distinct(r["repeats"] for r in measured if "scan" not in r) or "?",
     }
-    text = report(encode, registration, meta)
+    text = report(encode, registration, meta, load_profile(args.results))
     print()
     print(text)
     if not args.no_write:

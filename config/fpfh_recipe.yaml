@@ -10,14 +10,15 @@
 # head (w_k = 1), and a wrong pose can collect as many descriptor-match inliers as the true one:
 #   - sparse KITTI (every 4th beam): a pose ~1 m short of the true motion (likely ground
 #     rings matched at equal range);
-#   - Livox MID-100 (one unit: 99 % of its points within 20 deg of its axis): a pose ~3-6 deg off
-#     whose inlier count exceeds the true one's, though fewer of its points touch the other scan.
+#   - Livox MID-100 (one unit, a narrow field of view): a pose ~3-6 deg off with more top-K
+#     support than the true one.
 # Refining the 8 best distinct RANSAC hypotheses and keeping the one whose source overlaps the
 # target most picks the true pose in those cases. bench/registration.py (docs/benchmarks.md), SR at
 # 1 m / 2 deg, precise pairs, full / sparse / dropout, paper's recipe -> this file:
 #   offsets 0-1:          100 / 96.2 / 96.2 %  ->  100 / 100 / 100 %
 #   held-out offsets 2-5: 98.1 / 94.2 / 98.1 % ->  100 / 98.1 / 100 %
 #   Livox MID-100 L2_12_13, held-out: 3 of 8   ->  8 of 8
-# (chosen on other cases: offset seed 0, offsets 0-5; the bench uses seed 2026).
+# Chosen on other cases (offset seed 0, offsets 0-5; the runs above use seed 2026): see the
+# Registration (registration-selection) section of docs/benchmarks.md.
 verification:
   num_starts: 8
