@@ -135,6 +135,19 @@ def save_checkpoint(network: CvsdNetwork, path: str | os.PathLike, *, stage: str
     return directory
 
 
+#: Backbone settings whose default changed, with the value every earlier checkpoint was written
+#: with: a checkpoint config without the key (none is known: to_dict writes every field) keeps
+#: the behaviour it was trained with instead of picking up the new default.
+_LEGACY_BACKBONE_DEFAULTS = {"coord_feature": "voxel_offset"}
+
+
+def _with_legacy_defaults(network: Any) -> Any:
+    if isinstance(network, dict) and isinstance(network.get("backbone"), dict):
+        backbone = {**_LEGACY_BACKBONE_DEFAULTS, **network["backbone"]}
+        network = {**network, "backbone": backbone}
+    return network
+
+
 def _parse_document(text: str, source: str) -> tuple[NetworkConfig, dict[str, Any]]:
     try:
         document = json.loads(text)
@@ -148,7 +161,7 @@ def _parse_document(text: str, source: str) -> tuple[NetworkConfig, dict[str, An
         raise CheckpointError(f"{source}: checkpoint format version {document.get('format_version')!r} "
                               f"is not supported (this is version {FORMAT_VERSION})")
     try:
-        network = NetworkConfig.from_dict(document["network"])
+        network = NetworkConfig.from_dict(_with_legacy_defaults(document["network"]))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{source}: invalid network config: {exc}") from exc
     metadata = document.get("metadata")

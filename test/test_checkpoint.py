@@ -11,6 +11,7 @@ from cvsd_model.checkpoint import (
     HEADER_KEY,
     WEIGHTS_FILE,
     CheckpointError,
+    describe,
     load_checkpoint,
     read_checkpoint_info,
     save_checkpoint,
@@ -138,6 +139,40 @@ def test_save_refuses_to_overwrite_and_unknown_stages(checkpoint_dir):
         save_checkpoint(network, path, stage="final", overwrite=True)
     save_checkpoint(network, path, stage="stage1", steps=5, overwrite=True)
     assert read_checkpoint_info(path).metadata["stage"] == "stage1"
+
+
+def test_coordinate_feature_choice_travels_with_the_checkpoint(tmp_path):
+    # A checkpoint trained with the former default (voxel offsets) still loads and runs as such;
+    # a new one records "absolute" (raw x, y, z), and inspect names either.
+    old_style = trained_looking_network(tiny_network_config(coord_feature="voxel_offset"))
+    path = save_checkpoint(old_style, tmp_path / "offset", stage="stage1", steps=10)
+    loaded, info = load_checkpoint(path)
+    assert info.network.backbone.coord_feature == "voxel_offset"
+    assert loaded.backbone.config.coord_feature == "voxel_offset"
+    assert "coords as voxel_offset" in describe(info)
+    points = synthetic_cloud(seed=4, dtype=torch.float64)
+    moved = points.clone()
+    moved[:, :3] += torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)  # whole voxels
+    loaded = loaded.double()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(moved).descriptors, loaded(points).descriptors,
+                                   rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(loaded(points).descriptors, old_style.double()(points).descriptors,
+                                   rtol=0, atol=0)
+
+    new_style = trained_looking_network(tiny_network_config())
+    new_info = read_checkpoint_info(save_checkpoint(new_style, tmp_path / "absolute", stage="stage1"))
+    assert new_info.network.backbone.coord_feature == "absolute"
+    assert "coords as absolute" in describe(new_info)
+
+    # A config written without the key (none is known) keeps the behaviour of its time.
+    text = json.loads((path / CONFIG_FILE).read_text())
+    del text["network"]["backbone"]["coord_feature"]
+    text = json.dumps(text)
+    tensors = {k: v.contiguous() for k, v in old_style.float().state_dict().items()}
+    save_file(tensors, str(path / WEIGHTS_FILE), metadata={HEADER_KEY: text})
+    (path / CONFIG_FILE).write_text(text)
+    assert read_checkpoint_info(path).network.backbone.coord_feature == "voxel_offset"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -123,16 +123,22 @@ def test_permuting_points_permutes_descriptors(tiny_model):
     torch.testing.assert_close(per_point_shuffled, per_point[perm], rtol=1e-10, atol=1e-10)
 
 
-def test_translation_by_whole_voxels_leaves_voxel_descriptors_unchanged(tiny_model):
+def test_translation_by_whole_voxels_leaves_voxel_offset_descriptors_unchanged():
+    # Only with coord_feature="voxel_offset": the default feeds raw x, y, z, which a shift changes.
+    torch.manual_seed(0)
+    offset_model = PointTransformerV3(tiny_config(coord_feature="voxel_offset")).double().eval()
+    absolute_model = PointTransformerV3(tiny_config()).double().eval()
     points = synthetic_cloud()
     moved = points.clone()
     moved[:, :3] += torch.tensor([3.0, -1.7, 0.4], dtype=torch.float64)  # 30, -17, 4 voxels
     with torch.no_grad():
-        out = tiny_model(points)
-        out_moved = tiny_model(moved)
+        out = offset_model(points)
+        out_moved = offset_model(moved)
+        absolute, absolute_moved = absolute_model(points), absolute_model(moved)
     assert torch.equal(out.voxels.grid, out_moved.voxels.grid)
     assert torch.equal(out_moved.voxels.origin - out.voxels.origin, torch.tensor([[30, -17, 4]]))
     torch.testing.assert_close(out_moved.features, out.features, rtol=1e-9, atol=1e-9)
+    assert not torch.allclose(absolute_moved.features, absolute.features, atol=1e-3)
 
 
 def test_clouds_in_one_batch_do_not_interact(tiny_model):
@@ -249,8 +255,27 @@ def test_voxelize_means_and_inverse_index_match_numpy():
                                    atol=1e-6)
 
 
-def test_coordinate_features_are_voxel_offsets():
+def test_default_coordinate_features_are_raw_xyz():
+    # The paper's 4 input channels: x, y, z in metres (Pointcept's "coord") and intensity.
+    assert PTv3Config().coord_feature == "absolute"
     model = PointTransformerV3(tiny_config())
+    points = torch.tensor([[0.05, 0.12, -0.01, 0.5], [12.0, -2.5, 1.75, 200.0]])
+    feats = model.input_features(points, None)
+    torch.testing.assert_close(feats[:, :3], points[:, :3], rtol=0, atol=0)
+    torch.testing.assert_close(feats[:, 3], torch.tensor([0.5, 200.0]) / 255.0)
+    # ... and those are what the stem sees: voxel means of raw coordinates (height included).
+    voxels = model.voxelize(points)
+    torch.testing.assert_close(voxels.features[:, :3], voxels.centroid)
+    stem_in = []
+    hook = model.stem.conv.register_forward_hook(lambda mod, args, out: stem_in.append(args[0]))
+    with torch.no_grad():
+        model(points)
+    hook.remove()
+    torch.testing.assert_close(stem_in[0][:, :3], points[:, :3])
+
+
+def test_coordinate_features_are_voxel_offsets():
+    model = PointTransformerV3(tiny_config(coord_feature="voxel_offset"))
     points = torch.tensor([[0.05, 0.12, -0.01, 0.5], [1.0, 2.0, 3.0, 200.0]])
     feats = model.input_features(points, None)
     assert torch.all(feats[:, :3] >= -0.5) and torch.all(feats[:, :3] < 0.5)
@@ -271,3 +296,58 @@ def test_real_kitti_scan_gives_unit_descriptors_for_every_point(shared_data):
     assert torch.isfinite(desc).all()
     torch.testing.assert_close(desc.norm(dim=1), torch.ones(len(points)))
     assert out.voxels.num_voxels < len(points)
+
+
+def test_non_finite_points_are_refused_with_their_count():
+    model = PointTransformerV3(tiny_config()).eval()
+    points = synthetic_cloud(dtype=torch.float32)
+    points[3, 0] = float("nan")
+    points[10, 2] = float("inf")
+    points[11, 3] = float("nan")  # intensity
+    with pytest.raises(ValueError, match=f"3 of {len(points)} point rows hold NaN or Inf"):
+        model(points)
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        model.voxelize(points[10:11])
+
+
+def test_training_forward_of_a_cloud_pooled_to_one_voxel():
+    # Five points within one 0.4 m cell: after two stride-2 poolings the coarsest level holds a
+    # single voxel, which plain BatchNorm1d refuses in training mode.
+    points = torch.tensor([[0.01, 0.02, 0.03, 0.1], [0.35, 0.05, 0.02, 0.2], [0.12, 0.38, 0.31, 0.3],
+                           [0.22, 0.21, 0.11, 0.4], [0.39, 0.33, 0.37, 0.5]])
+    torch.manual_seed(0)
+    model = PointTransformerV3(tiny_config()).train()
+    grid = model.voxelize(points).grid
+    assert len(torch.unique(grid >> 2, dim=0)) == 1 and len(torch.unique(grid >> 1, dim=0)) > 1
+    with pytest.raises(ValueError, match="more than 1 value per channel"):
+        torch.nn.BatchNorm1d(4).train()(torch.randn(1, 4))
+    norm = model.encoder[-1].pool.norm
+    before = (norm.running_mean.clone(), norm.running_var.clone(), int(norm.num_batches_tracked))
+    out = model(points)
+    assert torch.isfinite(out.features).all()
+    out.features.sum().backward()
+    assert model.stem.conv.weight.grad is not None and torch.isfinite(model.stem.conv.weight.grad).all()
+    # The single-row level was normalised with the running statistics, which stayed as they were.
+    assert torch.equal(norm.running_mean, before[0]) and torch.equal(norm.running_var, before[1])
+    assert int(norm.num_batches_tracked) == before[2]
+    # A level with more rows updates them as usual.
+    assert int(model.encoder[1].pool.norm.num_batches_tracked) == 1
+
+
+def test_single_row_batch_norm_uses_running_statistics():
+    from cvsd_model.backbone.ptv3 import BatchNorm
+
+    norm = BatchNorm(3, eps=1e-3, momentum=0.01)
+    with torch.no_grad():
+        norm.running_mean.copy_(torch.tensor([1.0, -2.0, 0.5]))
+        norm.running_var.copy_(torch.tensor([4.0, 0.25, 1.0]))
+        norm.weight.copy_(torch.tensor([2.0, 1.0, 0.5]))
+        norm.bias.copy_(torch.tensor([0.0, 1.0, -1.0]))
+    x = torch.tensor([[3.0, -1.0, 2.5]])
+    expected = (x - norm.running_mean) / torch.sqrt(norm.running_var + 1e-3) * norm.weight + norm.bias
+    torch.testing.assert_close(norm.train()(x), expected)
+    torch.testing.assert_close(norm.eval()(x), expected)
+    many = torch.randn(6, 3)
+    plain = torch.nn.BatchNorm1d(3, eps=1e-3, momentum=0.01)
+    plain.load_state_dict(norm.state_dict())
+    torch.testing.assert_close(norm.train()(many), plain.train()(many))

@@ -122,3 +122,31 @@ def test_invalid_inputs_are_refused():
         hilbert_encode(torch.tensor([[-1, 0, 0]]), 3)
     with pytest.raises(ValueError, match="voxels along one axis"):
         depth_for(torch.tensor([[1 << 16, 0, 0]]))
+
+
+def test_depth_is_ptv3s_bit_length_of_the_largest_coordinate():
+    # PTv3 (Pointcept v1.5 Point.serialization): depth = int(grid_coord.max()).bit_length().
+    assert depth_for(torch.tensor([[7, 0, 3]])) == 3  # bit_length(max + 1) would give 4
+    assert depth_for(torch.tensor([[8, 0, 0]])) == 4
+    assert depth_for(torch.tensor([[0, 0, 0]])) == 1  # one cell still needs one bit per axis
+    assert depth_for(torch.tensor([[1, 1, 0]])) == 1
+    assert depth_for(torch.tensor([[(1 << 16) - 1, 0, 0]])) == 16
+    assert serialize(torch.zeros(1, 3, dtype=torch.int64), torch.zeros(1, dtype=torch.int64)).depth == 1
+
+
+def test_hilbert_order_of_a_grid_up_to_7_is_the_depth_3_curve():
+    gen = torch.Generator().manual_seed(4)
+    grid = torch.unique(torch.randint(0, 8, (120, 3), generator=gen), dim=0)
+    grid[0] = torch.tensor([7, 7, 7])  # max == 7
+    grid = torch.unique(grid, dim=0)
+    batch = torch.zeros(len(grid), dtype=torch.int64)
+    s = serialize(grid, batch)
+    assert s.depth == 3
+    k = s.names.index("hilbert")
+    depth3 = hilbert_encode(grid, 3)
+    assert torch.equal(s.code[k], depth3)
+    assert torch.equal(s.order[k], torch.argsort(depth3))
+    # The depth-4 curve orders the same voxels differently: the depth matters.
+    assert not torch.equal(torch.argsort(hilbert_encode(grid, 4)), torch.argsort(depth3))
+    kt = s.names.index("hilbert-trans")
+    assert torch.equal(s.code[kt], hilbert_encode(grid[:, [1, 0, 2]], 3))

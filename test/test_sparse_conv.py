@@ -103,3 +103,71 @@ def test_coordinates_out_of_range_are_refused():
     rulebook = build_rulebook(VoxelHashTable(torch.tensor([[0, 0, 0]]), torch.tensor([0])), 3)
     with pytest.raises(ValueError, match="kernel 3"):
         conv(torch.zeros(1, 2), rulebook)
+
+
+def _bfloat16_accumulated_reference(conv, features, rulebook):
+    """What the convolution computed before it accumulated in float32: bfloat16 products summed
+    into a bfloat16 output (centre, every offset's index_add, then the bias)."""
+    f = features.to(torch.bfloat16)
+    w = conv.weight.detach().to(torch.bfloat16)
+    centre = w.shape[0] // 2
+    out = f @ w[centre]
+    for k in range(w.shape[0]):
+        lo, hi = rulebook.splits[k], rulebook.splits[k + 1]
+        if hi > lo:
+            out.index_add_(0, rulebook.out_index[lo:hi], f[rulebook.in_index[lo:hi]] @ w[k])
+    return out + conv.bias.detach().to(torch.bfloat16)
+
+
+def test_bfloat16_autocast_accumulates_in_float32():
+    # A dense block: every voxel away from the faces has all 125 neighbours of a 5^3 kernel, and
+    # inputs with a large common offset make the partial sums large against each product.
+    side, kernel_size, c_in, c_out = 9, 5, 8, 8
+    grid = torch.cartesian_prod(*[torch.arange(side)] * 3)
+    batch = torch.zeros(len(grid), dtype=torch.int64)
+    rulebook = build_rulebook(VoxelHashTable(grid, batch), kernel_size)
+    torch.manual_seed(0)
+    conv = SubmanifoldConv3d(c_in, c_out, kernel_size, bias=True)
+    with torch.no_grad():
+        conv.weight.add_(0.02)  # same-signed products: a long sum of like terms
+    features = 20.0 + 5.0 * torch.randn(len(grid), c_in)
+
+    weight64 = to_dense_conv3d_weight(conv.weight.detach().double(), kernel_size)
+    dense = features.double().T.reshape(1, c_in, side, side, side)
+    ref = F.conv3d(dense, weight64, conv.bias.detach().double(), padding=kernel_size // 2)
+    expected = ref[0].reshape(c_out, -1).T
+
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        fast = conv(features, rulebook)
+    assert fast.dtype == torch.float32
+    old = _bfloat16_accumulated_reference(conv, features, rulebook)
+    error = (fast.double() - expected).abs().max().item()
+    old_error = (old.double() - expected).abs().max().item()
+    scale = expected.abs().max().item()
+    # bfloat16 products alone cost ~2**-9 of each term; a bfloat16 sum rounds at every step.
+    assert error < 0.3 * old_error, (error, old_error, scale)
+    assert error < 1e-2 * scale
+
+    # The autograd branch gives the same sums, and gradients flow to the inputs and the weight.
+    leaf = features.clone().requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        trained = conv(leaf, rulebook)
+    assert trained.dtype == torch.float32 and trained.requires_grad
+    torch.testing.assert_close(trained.detach(), fast, rtol=1e-6, atol=1e-4)
+    trained.square().mean().backward()
+    conv64 = SubmanifoldConv3d(c_in, c_out, kernel_size, bias=True).double()
+    conv64.load_state_dict({k: v.double() for k, v in conv.state_dict().items()})
+    leaf64 = features.double().requires_grad_(True)
+    conv64(leaf64, rulebook).square().mean().backward()
+    for got, want in ((leaf.grad, leaf64.grad), (conv.weight.grad, conv64.weight.grad),
+                      (conv.bias.grad, conv64.bias.grad)):
+        assert got is not None and torch.isfinite(got).all()
+        assert (got.double() - want).abs().max() < 0.05 * want.abs().max()
+
+
+def test_float32_and_float64_outputs_keep_their_dtype():
+    grid, batch = random_voxels((5, 5, 5), 0.5, num_clouds=1, seed=2)
+    rulebook = build_rulebook(VoxelHashTable(grid, batch), 3)
+    conv = SubmanifoldConv3d(2, 3, 3)
+    assert conv(torch.randn(len(grid), 2), rulebook).dtype == torch.float32
+    assert conv.double()(torch.randn(len(grid), 2, dtype=torch.float64), rulebook).dtype == torch.float64

@@ -2,7 +2,8 @@
 
 Same architecture as Pointcept's PT-v3m1, without spconv / flash-attn / torch-scatter:
 
-- input: per-point x, y, z, intensity, voxelised at 0.1 m (mean of the points' features);
+- input: per-point x, y, z (raw, in metres) and intensity (normalised to [0, 1]), voxelised at
+  0.1 m (mean of the points' features), as Pointcept's outdoor configs feed "coord" + strength;
 - stem: submanifold sparse conv 4 -> 32 (kernel 5, no bias) + BatchNorm + GELU;
 - encoder: 5 stages, channels (32, 64, 128, 256, 512), depths (2, 2, 2, 6, 2); each stage after
   the first starts with grid pooling (stride 2: Linear, max over the 2x2x2 children, BN, GELU);
@@ -16,7 +17,8 @@ Same architecture as Pointcept's PT-v3m1, without spconv / flash-attn / torch-sc
 The paper fixes voxel size, stem, encoder channels/depths, serialization and descriptor size;
 everything else follows PTv3's published defaults (heads (2, 4, 8, 16, 32) / (4, 4, 8, 16),
 patch size 1024 as in its outdoor configs, drop path 0.3, BN eps 1e-3 momentum 0.01, qkv bias,
-no attention dropout, no RPE).
+no attention dropout, no RPE). Serialization depth: `int(grid.max()).bit_length()`, PTv3's rule
+as released (see serialization.depth_for).
 
 Deviations from Pointcept, each for a stated reason (and one non-deviation):
 - orders are shuffled only in training mode: PTv3 also shuffles at test time, which makes the
@@ -26,7 +28,13 @@ Deviations from Pointcept, each for a stated reason (and one non-deviation):
   amounts to, and only its not yet covered voxels are computed; a cloud with fewer voxels than
   one patch is one patch of its own size (as in PTv3's flash-attention path; its fallback path
   shrinks the patch of the whole batch to the smallest cloud). Clouds never interact;
-- coordinates enter as the offset from the voxel centre (see voxelization.COORD_FEATURES).
+- BatchNorm given a single row in training (a tiny cloud pooled to one voxel) normalises it with
+  the running statistics instead of raising (`BatchNorm`); batch statistics of one row are
+  undefined, Pointcept would stop with torch's "Expected more than 1 value per channel";
+- non-finite points are refused with a ValueError before voxelisation;
+- option `coord_feature="voxel_offset"`: the coordinate channels hold the offset from the voxel
+  centre instead of raw x, y, z (translation-invariant by whole voxels; see
+  voxelization.COORD_FEATURES). The default, "absolute", is Pointcept's input.
 """
 from __future__ import annotations
 
@@ -54,7 +62,7 @@ class PTv3Config:
     """Architecture of the PTv3 student. Defaults: the paper's Table A1 plus PTv3 defaults."""
 
     voxel_size: float = 0.1
-    coord_feature: str = "voxel_offset"
+    coord_feature: str = "absolute"
     intensity_rule: str = "auto"
     intensity_scale: float = 255.0
     stem_kernel: int = 5
@@ -396,8 +404,24 @@ class Block(nn.Module):
         return x
 
 
-def _batch_norm(channels: int, config: PTv3Config) -> nn.BatchNorm1d:
-    return nn.BatchNorm1d(channels, eps=config.bn_eps, momentum=config.bn_momentum)
+class BatchNorm(nn.BatchNorm1d):
+    """BatchNorm1d that accepts a single row in training mode.
+
+    Batch statistics of one row are undefined (torch raises "Expected more than 1 value per
+    channel when training"); such a row, e.g. the one voxel of a tiny cloud at the coarsest
+    level, is normalised with the running statistics, which it does not update. Any other input
+    is plain BatchNorm1d (same parameters and buffers, so checkpoints are unchanged).
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training and x.dim() == 2 and x.shape[0] == 1 and self.track_running_stats:
+            return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
+                                training=False, momentum=0.0, eps=self.eps)
+        return super().forward(x)
+
+
+def _batch_norm(channels: int, config: PTv3Config) -> BatchNorm:
+    return BatchNorm(channels, eps=config.bn_eps, momentum=config.bn_momentum)
 
 
 class Stem(nn.Module):
@@ -511,6 +535,11 @@ class PointTransformerV3(nn.Module):
             raise ValueError(f"points must be (N, 4) x, y, z, intensity; got shape {tuple(points.shape)}")
         if points.shape[0] == 0:
             raise ValueError("cannot encode an empty cloud")
+        finite = torch.isfinite(points[:, :4]).all(dim=1)
+        if not bool(finite.all()):
+            bad = int((~finite).sum())
+            raise ValueError(f"{bad} of {points.shape[0]} point rows hold NaN or Inf in x, y, z or "
+                             "intensity; drop them before encoding")
         dtype = self.stem.conv.weight.dtype
         points = points[:, :4].to(dtype)
         return voxelize(points[:, :3], self.input_features(points, batch), self.config.voxel_size, batch)

@@ -148,12 +148,20 @@ def encode(grid: torch.Tensor, batch: torch.Tensor, depth: int, order: str) -> t
 
 
 def depth_for(grid: torch.Tensor) -> int:
-    """Smallest depth whose cube holds every coordinate (PTv3: bit_length(max + 1))."""
-    top = int(grid.max()) + 1 if grid.numel() else 1
-    depth = top.bit_length()
+    """Serialization depth of a level-0 grid: `int(grid.max()).bit_length()`, at least 1.
+
+    This is PTv3's rule as released with the paper (Pointcept v1.5.x `Point.serialization`:
+    `depth = int(self.grid_coord.max()).bit_length()`), the smallest cube 2**depth that holds
+    every coordinate. (Pointcept v1.6.0, the Sonata release, changed it to
+    `int(self.grid_coord.max() + 1).bit_length()`, one level deeper whenever max + 1 is a power
+    of two; Z-order codes are the same either way, Hilbert orders are not.) A grid of a single
+    cell (max == 0) gets depth 1, since a curve needs at least one bit per axis.
+    """
+    top = int(grid.max()) if grid.numel() else 0
+    depth = max(1, top.bit_length())
     if depth > MAX_DEPTH:
         raise ValueError(
-            f"the cloud spans {top} voxels along one axis; serialization supports at most "
+            f"the cloud spans {top + 1} voxels along one axis; serialization supports at most "
             f"2**{MAX_DEPTH} (use a larger voxel size or crop the cloud)"
         )
     return depth

@@ -18,7 +18,8 @@ sites never grows. It is built here from two pieces, both plain tensor code (CPU
 `SubmanifoldConv3d.forward` then gathers the inputs of all pairs, multiplies each offset's
 pairs by that offset's weight and adds the products into their outputs with one index_add
 (in memory-bounded groups of offsets; the centre offset, present for every voxel, is a plain
-matmul). A rulebook is built once per
+matmul). Under autocast the products are bfloat16 / float16 matmuls, but the sum over the
+offsets is accumulated, and returned, in float32. A rulebook is built once per
 voxel level and kernel size and shared by every convolution on that level (spconv's
 "indice_key").
 
@@ -244,11 +245,20 @@ class SubmanifoldConv3d(nn.Module):
             raise ValueError(f"{features.shape[0]} feature rows for a rulebook of "
                              f"{rulebook.num_voxels} voxels")
         centre = self.weight.shape[0] // 2
-        out = features @ self.weight[centre]
+        # The products run in the matmul's dtype (bfloat16 / float16 under autocast), but their
+        # sum over up to k**3 offsets (and the bias) is accumulated in float32 (or wider), not
+        # in bfloat16, whose 8-bit mantissa drops the small terms of a long sum. The output is
+        # float32 under autocast; the ops after it (Linear, attention) recast it as they need.
+        centre_out = features @ self.weight[centre]
+        compute_dtype = centre_out.dtype
+        accumulate_dtype = torch.promote_types(compute_dtype, torch.float32)
+        out = centre_out.to(accumulate_dtype)
         # Offsets are taken in groups whose gathered inputs and products fit `chunk_bytes`: one
         # gather and one index_add per group instead of one per offset (fewer, larger kernels;
         # a small level is a single group).
-        row_bytes = (self.in_channels + self.out_channels) * features.element_size()
+        item = torch.empty((), dtype=compute_dtype).element_size()
+        row_bytes = ((self.in_channels + self.out_channels) * max(item, features.element_size())
+                     + (self.out_channels * out.element_size() if accumulate_dtype != compute_dtype else 0))
         budget = max(1, self.chunk_bytes // row_bytes)
         splits = rulebook.splits
         o = 0
@@ -267,19 +277,23 @@ class SubmanifoldConv3d(nn.Module):
                 contribution = parts[0] if len(parts) == 1 else torch.cat(parts)
             else:
                 # Without autograd the products go straight into one buffer (no concatenation).
-                # out= bypasses autocast, so operands take out's dtype (bfloat16 under autocast).
-                gathered = gathered.to(out.dtype)
-                weight = self.weight.to(out.dtype)
-                contribution = out.new_empty(hi - lo, self.out_channels)
+                # out= bypasses autocast, so the operands are cast to the dtype autocast gave
+                # the centre product (bfloat16 under bfloat16 autocast).
+                gathered = gathered.to(compute_dtype)
+                weight = self.weight.to(compute_dtype)
+                contribution = gathered.new_empty(hi - lo, self.out_channels)
                 for k in range(first, o):
                     if splits[k + 1] > splits[k]:
                         torch.mm(gathered[splits[k] - lo:splits[k + 1] - lo], weight[k],
                                  out=contribution[splits[k] - lo:splits[k + 1] - lo])
             # In place is safe under autograd: no earlier op saved `out` for its backward.
-            out.index_add_(0, rulebook.out_index[lo:hi], contribution)
+            out.index_add_(0, rulebook.out_index[lo:hi], contribution.to(accumulate_dtype))
         if self.bias is not None:
-            out.add_(self.bias)  # in place, like the index_add: nothing saved `out` for backward
-        return out
+            # In place, like the index_add: nothing saved `out` for backward.
+            out.add_(self.bias.to(accumulate_dtype))
+        # Autocast (float32 weights): float32 out. A model cast to a low precision as a whole
+        # gets its own dtype back, rounded once from the float32 sum.
+        return out.to(torch.promote_types(compute_dtype, self.weight.dtype))
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "

@@ -22,13 +22,16 @@ from cvsd_model.backbone.sparse_conv import MAX_GRID_COORDINATE
 #: Every rule clamps the result to [0, 1].
 INTENSITY_RULES = ("auto", "scale", "zero")
 
-#: What the three coordinate input channels hold.
+#: What the three coordinate input channels hold (`PTv3Config.coord_feature`).
+#: - "absolute" (default): raw x, y, z in metres, in the frame the cloud arrives in (the
+#:   sensor's, for a scan), as Pointcept's outdoor PTv3 configs feed "coord": with intensity,
+#:   the paper's 4 input channels. Keeps absolute position, height above the sensor in
+#:   particular; not translation-invariant.
 #: - "voxel_offset": the point's offset from its voxel centre in voxel units, in [-0.5, 0.5].
-#:   Translation-invariant (a shift by whole voxels changes nothing), which a registration
-#:   descriptor wants; the voxel grid itself carries the absolute layout.
-#: - "absolute": raw x, y, z in metres, as Pointcept's outdoor PTv3 configs feed "coord"; not
-#:   translation-invariant.
-COORD_FEATURES = ("voxel_offset", "absolute")
+#:   Translation-invariant (a shift by whole voxels changes nothing), but drops absolute
+#:   position and height, which only the voxel layout then carries. Kept for checkpoints
+#:   trained with it (their config records the choice).
+COORD_FEATURES = ("absolute", "voxel_offset")
 
 
 def normalize_intensity(intensity: torch.Tensor, batch: torch.Tensor | None = None, rule: str = "auto",
