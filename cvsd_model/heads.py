@@ -19,14 +19,19 @@ from torch import nn
 
 
 class DescriptorHead(nn.Module):
-    """(V, C) decoder features -> (V, d) L2-normalised descriptors."""
+    """(V, C) decoder features -> (V, d) raw embeddings and their L2-normalised descriptors.
+
+    The raw embedding is what Stage 1's MSE term regresses (the paper's Phi); every matching
+    step uses the normalised descriptor.
+    """
 
     def __init__(self, in_channels: int, descriptor_dim: int = 128):
         super().__init__()
         self.linear = nn.Linear(in_channels, descriptor_dim)
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.linear(features), dim=-1)
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raw = self.linear(features)
+        return raw, F.normalize(raw, dim=-1)
 
 
 class ConfidenceHead(nn.Module):

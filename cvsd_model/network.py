@@ -55,13 +55,20 @@ class NetworkConfig:
 @dataclass
 class NetworkOutput:
     """descriptors: (V, d) L2-normalised, one per voxel of `voxels` (its `point_to_voxel` maps
-    every input point to its row, so a point's descriptor is descriptors[point_to_voxel])."""
+    every input point to its row, so a point's descriptor is descriptors[point_to_voxel]);
+    embeddings: (V, d) the same before normalisation (Stage 1 regresses them)."""
 
     descriptors: torch.Tensor
     voxels: VoxelGrid
+    embeddings: torch.Tensor | None = None
 
     def point_descriptors(self) -> torch.Tensor:
         return self.descriptors.index_select(0, self.voxels.point_to_voxel)
+
+    def point_embeddings(self) -> torch.Tensor:
+        if self.embeddings is None:
+            raise ValueError("this output carries no raw embeddings")
+        return self.embeddings.index_select(0, self.voxels.point_to_voxel)
 
 
 class CvsdNetwork(nn.Module):
@@ -76,4 +83,5 @@ class CvsdNetwork(nn.Module):
     def forward(self, points: torch.Tensor, batch: torch.Tensor | None = None) -> NetworkOutput:
         """points (N, 4) x, y, z, raw intensity; batch (N,) cloud ids for several clouds at once."""
         out = self.backbone(points, batch)
-        return NetworkOutput(self.descriptor_head(out.features), out.voxels)
+        raw, descriptors = self.descriptor_head(out.features)
+        return NetworkOutput(descriptors, out.voxels, raw)

@@ -5,6 +5,7 @@ from cvsd_model.data.augment import (
     keep_every_nth_beam,
     point_dropout,
     random_point_dropout,
+    random_rigid_view,
     random_yaw_offset,
 )
 
@@ -14,5 +15,6 @@ __all__ = [
     "keep_every_nth_beam",
     "point_dropout",
     "random_point_dropout",
+    "random_rigid_view",
     "random_yaw_offset",
 ]

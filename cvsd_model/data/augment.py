@@ -26,6 +26,7 @@ __all__ = [
     "random_point_dropout",
     "point_dropout",
     "random_yaw_offset",
+    "random_rigid_view",
 ]
 
 # Histogram resolution of the clustering: bins per average beam spacing. Fine enough to
@@ -212,4 +213,22 @@ def random_yaw_offset(rng: np.random.Generator, max_translation_m: float = 10.0)
     T[:3, :3] = rotation_about_axis([0, 0, 1], rng.uniform(-np.pi, np.pi))
     direction = rng.uniform(-np.pi, np.pi)
     T[:3, 3] = rng.uniform(0, max_translation_m) * np.array([math.cos(direction), math.sin(direction), 0.0])
+    return T
+
+
+def random_rigid_view(rng: np.random.Generator, max_rotation_deg: float = 15.0,
+                      max_translation_m: float = 2.0) -> np.ndarray:
+    """Stage 1's rigid-view augmentation T_aug (Appendix A): a rotation about a uniformly random
+    axis by an angle ~ U[-max, max] deg and a translation ~ U[-t, t]^3 m. 4x4 float64.
+
+    Applied to a scan without resampling (same points, same order), so view A's point i and
+    view B's point i correspond."""
+    from cvsd_model.geometry import rotation_about_axis
+
+    axis = rng.normal(size=3)
+    while np.linalg.norm(axis) < 1e-9:  # a zero draw has no direction (probability ~0)
+        axis = rng.normal(size=3)
+    T = np.eye(4)
+    T[:3, :3] = rotation_about_axis(axis, math.radians(rng.uniform(-max_rotation_deg, max_rotation_deg)))
+    T[:3, 3] = rng.uniform(-max_translation_m, max_translation_m, size=3)
     return T

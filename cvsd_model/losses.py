@@ -1,0 +1,125 @@
+"""Training objectives, each a small function returning a scalar tensor.
+
+Stage 1 (paper, "Stage-1: Cross-Modal Distillation Pretraining", Eq. 3-8, Appendix A):
+
+    L_distill = mean_{i in I} (1 - <phi~_i, z~_i>) + lambda_mse * MSE(Phi_I, Z_I)      (Eq. 4)
+    L_sph     = mean_{i in I} [theta_i + max(0, theta_i - m)^2],  theta_i = arccos <phi~_i, z~_i>
+    L_InfoNCE = 1/2 [CE(Phi~A Phi~B^T / tau, y) + CE(Phi~B Phi~A^T / tau, y)]   over M_rv anchors
+    L_eq      = mean_{i = 1..N} (1 - <phi~A_i, phi~B_i>)
+    L_stage1  = w_d L_distill + w_s L_sph + w_n L_InfoNCE + w_e L_eq
+
+with z_i = W_proj f_i the projected teacher feature and ~ the L2 normalisation. Paper values:
+lambda_mse 0.1, m 0.2 rad, tau 0.07, M_rv 2048, weights 1.0 / 0.3 / 0.5 / 0.3.
+
+Where the paper is silent:
+- MSE is torch's mean over all |I| x d elements, between the student's descriptors before
+  L2 normalisation (Phi, the descriptor head's linear output) and Z: the paper writes Phi, and
+  writes normalisation explicitly (~) wherever it applies;
+- arccos has an infinite derivative at +-1, which a perfectly aligned (or opposite) pair
+  reaches: `safe_arccos` keeps the value exact and caps the derivative's magnitude at
+  1 / sqrt(ARCCOS_EPS), so theta's gradient stays finite and points the right way;
+- InfoNCE anchors are drawn uniformly without replacement among the N index-aligned points
+  (all of them when N < M_rv).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+#: 1 - x^2 is floored at this in arccos' derivative: |d theta / dx| <= 1000.
+ARCCOS_EPS = 1e-6
+
+
+class _SafeArccos(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        x = x.clamp(-1.0, 1.0)
+        ctx.save_for_backward(x)
+        return torch.arccos(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return -grad / torch.sqrt((1.0 - x * x).clamp(min=ARCCOS_EPS))
+
+
+def safe_arccos(x: torch.Tensor) -> torch.Tensor:
+    """arccos(clamp(x, -1, 1)) with a finite derivative everywhere (see ARCCOS_EPS)."""
+    return _SafeArccos.apply(x)
+
+
+def cosine(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Row-wise cosine similarity of (P, d) tensors -> (P,)."""
+    return (F.normalize(a, dim=-1) * F.normalize(b, dim=-1)).sum(-1)
+
+
+def distill_loss(student: torch.Tensor, teacher: torch.Tensor, lambda_mse: float = 0.1) -> torch.Tensor:
+    """Eq. (4): student (|I|, d) raw descriptors Phi_I, teacher (|I|, d) projected Z_I."""
+    return (1.0 - cosine(student, teacher)).mean() + lambda_mse * F.mse_loss(student, teacher)
+
+
+def spherical_loss(student: torch.Tensor, teacher: torch.Tensor, margin: float = 0.2) -> torch.Tensor:
+    """Eq. (6): geodesic angle plus a squared hinge beyond `margin` radians."""
+    theta = safe_arccos(cosine(student, teacher))
+    return (theta + F.relu(theta - margin) ** 2).mean()
+
+
+def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float = 0.07) -> torch.Tensor:
+    """Eq. (7): symmetric InfoNCE of row-aligned (M, d) descriptors (row k of a matches row k of b)."""
+    a = F.normalize(a, dim=-1)
+    b = F.normalize(b, dim=-1)
+    logits = a @ b.T / temperature
+    labels = torch.arange(a.shape[0], device=a.device)
+    return 0.5 * (F.cross_entropy(logits, labels) + F.cross_entropy(logits.T, labels))
+
+
+def equivariance_loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Eq. (8): mean (1 - cos) over all N index-aligned pairs."""
+    return (1.0 - cosine(a, b)).mean()
+
+
+@dataclass(frozen=True)
+class Stage1LossConfig:
+    """The paper's Stage-1 objective constants (Appendix A)."""
+
+    w_distill: float = 1.0
+    w_sph: float = 0.3
+    w_infonce: float = 0.5
+    w_eq: float = 0.3
+    lambda_mse: float = 0.1
+    margin: float = 0.2
+    temperature: float = 0.07
+    num_anchors: int = 2048
+
+    def __post_init__(self) -> None:
+        if min(self.w_distill, self.w_sph, self.w_infonce, self.w_eq, self.lambda_mse, self.margin) < 0:
+            raise ValueError("Stage-1 loss weights, lambda_mse and margin must be >= 0")
+        if self.temperature <= 0 or self.num_anchors < 2:
+            raise ValueError("temperature must be > 0 and num_anchors >= 2")
+
+
+def stage1_losses(phi_a: torch.Tensor, phi_b: torch.Tensor, z: torch.Tensor, visible: torch.Tensor,
+                  anchors: torch.Tensor, config: Stage1LossConfig) -> dict[str, torch.Tensor]:
+    """Every Stage-1 term and their weighted sum ("total").
+
+    phi_a, phi_b (N, d): raw point descriptors of views A and B (index-aligned);
+    z (|I|, d): projected teacher features of the visible points `visible` (|I|,) of view A;
+    anchors (M,): point indices for InfoNCE.
+    """
+    student_visible = phi_a.index_select(0, visible)
+    if visible.numel():
+        distill = distill_loss(student_visible, z, config.lambda_mse)
+        sph = spherical_loss(student_visible, z, config.margin)
+    else:  # no point seen by a camera: the cross-modal terms have nothing to say (zero, no NaN)
+        distill = sph = phi_a.sum() * 0.0
+    terms = {
+        "distill": distill,
+        "sph": sph,
+        "infonce": info_nce(phi_a.index_select(0, anchors), phi_b.index_select(0, anchors), config.temperature),
+        "eq": equivariance_loss(phi_a, phi_b),
+    }
+    weights = {"distill": config.w_distill, "sph": config.w_sph, "infonce": config.w_infonce, "eq": config.w_eq}
+    terms["total"] = sum(weights[k] * terms[k] for k in weights)
+    return terms
