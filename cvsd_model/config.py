@@ -149,6 +149,20 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> Registratio
     return from_dict(RegistrationConfig, data)
 
 
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` arguments -> {dotted key: YAML-parsed value} (one parser for every CLI)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {key.strip()}: value {value!r} is not valid YAML") from exc
+    return out
+
+
 def to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
 

@@ -26,25 +26,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _parse_value(text: str):
-    import yaml
-
-    return yaml.safe_load(text)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from cvsd_model.config import ConfigError, load_config
+    from cvsd_model.config import ConfigError, load_config, parse_overrides
     from cvsd_model.io import CloudReadError, read_points
     from cvsd_model.registration import Registrator
 
     try:
-        overrides = {}
-        for item in args.set:
-            if "=" not in item:
-                raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-            key, value = item.split("=", 1)
-            overrides[key.strip()] = _parse_value(value)
+        overrides = parse_overrides(args.set)
         if args.backend:
             overrides["backend"] = args.backend
         if args.checkpoint:

@@ -140,7 +140,7 @@ class DinoV2Teacher:
         std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
         out = []
         for image in images:
-            pixels = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+            pixels = torch.tensor(np.asarray(image)).permute(2, 0, 1)[None].float() / 255.0  # a copy: images may be read-only
             pixels = F.interpolate(pixels, size=(height, width), mode="bilinear", align_corners=False,
                                    antialias=True)
             out.append((pixels - mean) / std)

@@ -1,0 +1,66 @@
+"""`cvsd-train STAGE --config FILE`: train the CVSD-Reg student (a thin shell over the Trainer).
+
+    cvsd-train stage1 --config config/train/stage1.yaml [--config config/train/tiny.yaml]
+                      [--set steps=1000] [--output runs/stage1] [--resume]
+    torchrun --nproc_per_node 4 -m cvsd_model.cli.train stage1 --config ...    (DDP)
+
+`--config` may be given several times: later files are partial overrides of earlier ones.
+Without --config the stage's own file (config/train/<stage>.yaml, the paper's values) is used.
+The run directory receives config.yaml, runs.jsonl (command, commit, precision), metrics.csv,
+tensorboard/, state/ (resume) and checkpoints/step_N/ (load with `--backend cvsd`).
+A configuration or data problem ends with one line on stderr and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cvsd-train", description=__doc__.splitlines()[0])
+    parser.add_argument("stage", choices=["stage1"], help="which training stage to run")
+    parser.add_argument("--config", action="append", default=[], metavar="FILE",
+                        help="training YAML (repeatable: later files override earlier ones)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one key, e.g. --set steps=1000 (repeatable)")
+    parser.add_argument("--output", help="run directory (default: output_dir of the config)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in the run directory from its state/")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from cvsd_model.config import ConfigError, parse_overrides
+    from cvsd_model.teacher.dinov2 import TeacherError
+    from cvsd_model.train.config import load_train_config, stage_config_path
+    from cvsd_model.train.state import TrainingStateError
+    from cvsd_model.train.trainer import Trainer
+
+    try:
+        files = args.config or [stage_config_path(args.stage)]
+        config = load_train_config(files[0], *files[1:], **parse_overrides(args.set))
+        if config.stage != args.stage:
+            raise ConfigError(f"{files[0]} configures {config.stage}, not {args.stage}")
+        run_dir = Path(args.output or config.output_dir)
+        if args.resume and not (run_dir / "state").is_dir():
+            raise TrainingStateError(f"--resume: no training state in {run_dir / 'state'}")
+        from cvsd_model.train.stage1 import Stage1Task
+
+        task = Stage1Task(config)
+        trainer = Trainer(config, task, run_dir, resume=args.resume, progress=not args.no_progress)
+        history = trainer.fit()
+    except (ConfigError, TrainingStateError, TeacherError, ValueError, FileNotFoundError) as exc:
+        print(f"cvsd-train: error: {exc}", file=sys.stderr)
+        return 2
+    if history:
+        last = history[-1]
+        terms = ", ".join(f"{k} {v:.4f}" for k, v in sorted(last.items()) if k not in ("step", "lr", "seconds"))
+        print(f"step {int(last['step'])}: {terms}")
+    print(f"run directory: {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Training: one loop (trainer.py) that every stage configures (stage1.py, ...)."""

@@ -1,0 +1,156 @@
+"""Typed configuration of a training run (`config/train/<stage>.yaml`, the paper's values).
+
+`load_train_config(path, *partials, **overrides)` reads a stage file, merges partial files
+(e.g. `config/train/tiny.yaml`) and dotted overrides on top, and checks every key and type with
+the same strict reader as the registration config: a typo fails instead of being ignored.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cvsd_model.config import ConfigError, _deep_merge, _expand_dotted, _read_yaml, from_dict
+from cvsd_model.losses import Stage1LossConfig
+from cvsd_model.network import NetworkConfig
+from cvsd_model.teacher.dinov2 import TeacherConfig
+
+TRAIN_CONFIG_DIR = Path(__file__).resolve().parents[1] / "defaults" / "train"
+STAGES = ("stage1",)
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+@dataclass(frozen=True)
+class OptimizerConfig:
+    lr: float
+    weight_decay: float
+    betas: list
+
+
+@dataclass(frozen=True)
+class SchedulerConfig:
+    warmup_steps: int
+    min_lr_ratio: float
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    sources: list
+    max_points: int
+    max_range: float
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    max_rotation_deg: float
+    max_translation: float
+
+
+@dataclass(frozen=True)
+class TeacherSection:
+    model: str
+    image_size: list
+    random_init: dict | None
+    seed: int
+    device: str
+    cache_dir: str
+    cache_dtype: str
+
+    def build(self, default_device: str) -> TeacherConfig:
+        device = default_device if self.device == "auto" else self.device
+        return TeacherConfig(model=self.model, image_size=tuple(self.image_size),
+                             random_init=self.random_init, seed=self.seed, device=device,
+                             cache_dir=self.cache_dir, cache_dtype=self.cache_dtype)
+
+
+@dataclass(frozen=True)
+class LossSection:
+    w_distill: float
+    w_sph: float
+    w_infonce: float
+    w_eq: float
+    lambda_mse: float
+    margin: float
+    temperature: float
+    num_anchors: int
+
+    def build(self) -> Stage1LossConfig:
+        return Stage1LossConfig(**self.__dict__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: str
+    output_dir: str
+    seed: int
+    steps: int
+    batch_size: int
+    grad_accumulation: int
+    precision: str
+    device: str
+    log_every: int
+    checkpoint_every: int
+    grad_clip: float
+    optimizer: OptimizerConfig
+    scheduler: SchedulerConfig
+    network: dict
+    data: DataConfig
+    augment: AugmentConfig
+    teacher: TeacherSection
+    loss: LossSection
+
+    def network_config(self) -> NetworkConfig:
+        try:
+            return NetworkConfig.from_dict(self.network)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"network: {exc}") from exc
+
+    def validate(self) -> None:
+        checks = [
+            (self.stage in STAGES, f"stage must be one of {', '.join(STAGES)}, got {self.stage!r}"),
+            (self.steps >= 1, "steps must be >= 1"),
+            (self.batch_size >= 1, "batch_size must be >= 1"),
+            (self.grad_accumulation >= 1, "grad_accumulation must be >= 1"),
+            (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
+            (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
+             f"device must be auto, cpu or cuda[:N], got {self.device!r}"),
+            (self.log_every >= 1 and self.checkpoint_every >= 1, "log_every and checkpoint_every must be >= 1"),
+            (self.grad_clip >= 0, "grad_clip must be >= 0 (0 disables)"),
+            (self.optimizer.lr > 0 and self.optimizer.weight_decay >= 0, "optimizer.lr must be > 0, weight_decay >= 0"),
+            (len(self.optimizer.betas) == 2 and all(0 <= b < 1 for b in self.optimizer.betas),
+             "optimizer.betas must be two numbers in [0, 1)"),
+            (self.scheduler.warmup_steps >= 0 and 0 <= self.scheduler.min_lr_ratio <= 1,
+             "scheduler.warmup_steps must be >= 0 and min_lr_ratio in [0, 1]"),
+            (isinstance(self.data.sources, list) and all(isinstance(s, dict) and "name" in s for s in self.data.sources),
+             "data.sources must be a list of mappings, each with a dataset `name`"),
+            (self.data.max_points >= 0 and self.data.max_range >= 0, "data.max_points and max_range must be >= 0"),
+            (self.augment.max_rotation_deg >= 0 and self.augment.max_translation >= 0,
+             "augment ranges must be >= 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+        self.network_config()
+        try:
+            self.loss.build()
+            self.teacher.build("cpu")
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+
+
+def stage_config_path(stage: str) -> Path:
+    return TRAIN_CONFIG_DIR / f"{stage}.yaml"
+
+
+def load_train_config(path: str | Path, *partials: str | Path, **overrides: Any) -> TrainConfig:
+    """The stage file at `path`, then each partial file, then dotted `overrides`."""
+    files = [Path(path), *(Path(p) for p in partials)]
+    data: dict[str, Any] = {}
+    for file in files:
+        data = _deep_merge(data, _read_yaml(file))
+    data = _deep_merge(data, _expand_dotted(overrides))
+    config = from_dict(TrainConfig, data)
+    config.validate()
+    # The files it was read from, recorded in the run directory (an attribute, not a YAML key).
+    object.__setattr__(config, "files", tuple(str(f) for f in files))
+    return config

@@ -1,0 +1,208 @@
+"""Stage 1: cross-modal distillation of the PTv3 student from the frozen DINOv2 teacher.
+
+One micro-batch, per frame (paper, "Stage-1", Appendix A):
+  1. the point budget bounds the frame (config data.max_points / max_range);
+  2. the teacher maps every camera image to a (C, 32, 64) patch-token map; the maps are lifted
+     onto the points (cvsd_model.teacher.lifting): features f_i for the visible set I;
+  3. view B = T_aug view A (random-axis rotation of U[-15, 15] deg, t ~ U[-2, 2]^3 m), the same
+     points in the same order; M_rv anchors are drawn among the N points;
+  4. both views of every frame go through the student in one stacked forward pass (one cloud
+     id per view), and the raw point embeddings Phi^A, Phi^B enter the Stage-1 objective with
+     z_i = W_proj f_i (cvsd_model.losses.stage1_losses), averaged over the frames.
+
+Only the student's backbone and descriptor head and the projector W_proj are trained: the
+confidence head belongs to Stage 2 (frozen here, so it keeps its initial weights and DDP sees
+no unused trainable parameter); the teacher is never part of the module. The checkpoint holds
+the student network (loads into `--backend cvsd`); W_proj is written beside it as
+`stage1_projector.safetensors` (for `cvsd-viz pca`; inference never needs it).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+from torch import nn
+
+from cvsd_model.checkpoint import save_checkpoint
+from cvsd_model.data.augment import random_rigid_view
+from cvsd_model.datasets.frames import LidarCameraFrame, PointBudget
+from cvsd_model.losses import Stage1LossConfig, stage1_losses
+from cvsd_model.network import CvsdNetwork, NetworkConfig
+from cvsd_model.teacher.dinov2 import DinoV2Teacher
+from cvsd_model.teacher.lifting import LiftedFeatures, ViewFeatures, lift_features
+from cvsd_model.train.config import TrainConfig
+
+PROJECTOR_FILE = "stage1_projector.safetensors"
+
+
+@dataclass
+class FrameSlice:
+    """One frame inside a stacked micro-batch: its views are rows [a, a + n) and [b, b + n)."""
+
+    offset_a: int
+    offset_b: int
+    num_points: int
+    visible: torch.Tensor        # (|I|,) point indices seen by a camera
+    teacher: torch.Tensor        # (|I|, C) lifted teacher features
+    anchors: torch.Tensor        # (M,) InfoNCE anchor indices
+
+
+@dataclass
+class Stage1Batch:
+    points: torch.Tensor         # (P, 4) both views of every frame, stacked
+    cloud: torch.Tensor          # (P,) cloud id: 2 b for frame b's view A, 2 b + 1 for view B
+    frames: list[FrameSlice]
+
+    def to(self, device: torch.device) -> "Stage1Batch":
+        return Stage1Batch(self.points.to(device), self.cloud.to(device), [
+            FrameSlice(f.offset_a, f.offset_b, f.num_points, f.visible.to(device), f.teacher.to(device),
+                       f.anchors.to(device)) for f in self.frames])
+
+
+class Stage1Model(nn.Module):
+    """Student network + projector W_proj; forward(batch) -> the Stage-1 loss terms."""
+
+    def __init__(self, network: CvsdNetwork, teacher_dim: int, loss: Stage1LossConfig):
+        super().__init__()
+        self.network = network
+        self.projector = nn.Linear(teacher_dim, network.config.descriptor_dim, bias=False)
+        self.loss_config = loss
+        network.confidence_head.requires_grad_(False)
+
+    def forward(self, batch: Stage1Batch) -> dict[str, torch.Tensor]:
+        out = self.network(batch.points, batch.cloud)
+        embeddings = out.point_embeddings()
+        totals: dict[str, torch.Tensor] = {}
+        # The losses in float32 whatever the autocast dtype of the network.
+        with torch.autocast(batch.points.device.type, enabled=False):
+            for frame in batch.frames:
+                phi_a = embeddings[frame.offset_a:frame.offset_a + frame.num_points].float()
+                phi_b = embeddings[frame.offset_b:frame.offset_b + frame.num_points].float()
+                z = self.projector(frame.teacher.float())
+                terms = stage1_losses(phi_a, phi_b, z, frame.visible, frame.anchors, self.loss_config)
+                for key, value in terms.items():
+                    totals[key] = totals.get(key, 0.0) + value / len(batch.frames)
+        return totals
+
+
+def _data_label(source: dict) -> str:
+    details = {k: v for k, v in source.items() if k != "name"}
+    return f"{source['name']}:{json.dumps(details, sort_keys=True)}"
+
+
+class Stage1Task:
+    """The Stage-1 step for the shared Trainer (cvsd_model.train.trainer)."""
+
+    name = "stage1"
+
+    def __init__(self, config: TrainConfig, frames: Sequence[LidarCameraFrame] | None = None,
+                 teacher: DinoV2Teacher | None = None, data_labels: Sequence[str] | None = None):
+        self.config = config
+        if frames is None:
+            from cvsd_model.datasets import build_dataset
+
+            frames = _Concat([build_dataset(s["name"], **{k: v for k, v in s.items() if k != "name"})
+                              for s in config.data.sources])
+            data_labels = [_data_label(s) for s in config.data.sources]
+        self.frames = frames
+        self.data_labels = list(data_labels or [])
+        default_device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.teacher = teacher or DinoV2Teacher(config.teacher.build(default_device))
+        self.budget = PointBudget(config.data.max_points, config.data.max_range)
+        self.loss_config = config.loss.build()
+
+    # ------------------------------------------------------------------ Trainer protocol
+    def build_model(self) -> Stage1Model:
+        network = CvsdNetwork(self.config.network_config())
+        return Stage1Model(network, self.teacher.feature_dim, self.loss_config)
+
+    def param_groups(self, model: nn.Module) -> list[dict]:
+        return [{"params": [p for p in model.parameters() if p.requires_grad]}]
+
+    def num_samples(self) -> int:
+        return len(self.frames)
+
+    def make_batch(self, indices: list[int], rng: np.random.Generator) -> Stage1Batch:
+        points, clouds, slices = [], [], []
+        offset = 0
+        for b, index in enumerate(indices):
+            frame = self.budget.apply(self.frames[index], rng)
+            lifted = self.lift(frame)
+            view_a = frame.points
+            T = random_rigid_view(rng, self.config.augment.max_rotation_deg, self.config.augment.max_translation)
+            view_b = view_a.copy()
+            view_b[:, :3] = (view_a[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+            n = view_a.shape[0]
+            anchors = rng.choice(n, size=min(self.loss_config.num_anchors, n), replace=False)
+            points += [view_a, view_b]
+            clouds += [np.full(n, 2 * b), np.full(n, 2 * b + 1)]
+            slices.append(FrameSlice(offset, offset + n, n, lifted.index, lifted.features,
+                                     torch.from_numpy(np.sort(anchors)).long()))
+            offset += 2 * n
+        return Stage1Batch(torch.from_numpy(np.concatenate(points)), torch.from_numpy(np.concatenate(clouds)).long(),
+                           slices)
+
+    def to_device(self, batch: Stage1Batch, device: torch.device) -> Stage1Batch:
+        return batch.to(device)
+
+    def export(self, model: nn.Module, directory: Path, step: int) -> Path:
+        teacher = self.teacher
+        notes = f"Stage-1 distillation from {teacher.label} (fingerprint {teacher.fingerprint})"
+        if teacher.config.random_init is not None:
+            notes += "; RANDOM-WEIGHT TEST TEACHER: the distilled features carry no visual semantics"
+        path = save_checkpoint(model.network, directory, stage="stage1", steps=step, data=self.data_labels,
+                               notes=notes, overwrite=True)
+        save_file({"weight": model.projector.weight.detach().cpu().contiguous()}, str(path / PROJECTOR_FILE),
+                  metadata={"teacher": teacher.label, "teacher_fingerprint": teacher.fingerprint,
+                            "teacher_dim": str(teacher.feature_dim)})
+        return path
+
+    # ------------------------------------------------------------------ shared with eval / viz
+    def lift(self, frame: LidarCameraFrame) -> LiftedFeatures:
+        """The teacher's features lifted onto `frame`'s points (all its cameras)."""
+        if not frame.cameras:
+            raise ValueError(f"frame {frame.name} has no camera: Stage 1 needs camera images")
+        maps = self.teacher([camera.image for camera in frame.cameras])
+        views = [ViewFeatures(maps[v], camera.intrinsics, camera.T_cam_lidar, camera.image_size)
+                 for v, camera in enumerate(frame.cameras)]
+        return lift_features(torch.from_numpy(frame.points[:, :3]), views)
+
+
+@torch.no_grad()
+def distillation_agreement(model: Stage1Model, task: Stage1Task, frame: LidarCameraFrame) -> tuple[torch.Tensor, torch.Tensor]:
+    """(visible indices, cosine of each visible point's student descriptor to its projected
+    teacher feature) for one frame, the network in eval mode (how far distillation got)."""
+    was_training = model.training
+    model.eval()
+    try:
+        lifted = task.lift(frame)
+        device = next(model.parameters()).device
+        out = model.network(torch.from_numpy(frame.points).to(device))
+        phi = out.point_embeddings().float().index_select(0, lifted.index.to(device))
+        z = model.projector(lifted.features.to(device))
+        cos = torch.nn.functional.cosine_similarity(phi, z, dim=1)
+    finally:
+        model.train(was_training)
+    return lifted.index, cos.cpu()
+
+
+class _Concat:
+    """Frames of several datasets, one index space."""
+
+    def __init__(self, datasets: list):
+        self.datasets = datasets
+        self.bounds = np.cumsum([0] + [len(d) for d in datasets])
+        if self.bounds[-1] == 0:
+            raise ValueError("the configured data sources hold no frame")
+
+    def __len__(self) -> int:
+        return int(self.bounds[-1])
+
+    def __getitem__(self, index: int) -> LidarCameraFrame:
+        which = int(np.searchsorted(self.bounds, index, side="right") - 1)
+        return self.datasets[which][index - int(self.bounds[which])]

@@ -1,0 +1,324 @@
+"""The one training loop. A stage (stage1.py, ...) decides only its model, its batch and its loss.
+
+    for step in range(start, steps):
+        for each of grad_accumulation micro-batches:
+            seed the micro-batch's RNGs from (seed, global micro-batch index)
+            batch = task.make_batch(sample indices, rng)
+            terms = model(batch)                       # named scalars, terms["total"] the objective
+            (terms["total"] / grad_accumulation).backward()     (DDP syncs on the last one)
+        clip, optimizer.step(), scheduler.step()
+        every log_every: rank-0 CSV + TensorBoard row of every term (means over ranks)
+        every checkpoint_every and at the end: rank 0 writes the training state and a checkpoint
+
+Determinism: micro-batch g (g = step * W * A + m * W + rank for world size W and A
+accumulation steps) draws its samples and every random number it uses (data augmentation,
+anchors, drop path, order shuffling) from seeds derived from (seed, g) alone. So a resumed run
+repeats the uninterrupted one exactly, and W ranks x 1 micro-batch compute the same gradients as
+1 rank x W accumulated micro-batches (up to float summation order). The RNG states are stored in
+the training state as well, for anything outside this scheme.
+
+Distributed: under `torchrun` (WORLD_SIZE > 1) the process group is gloo on CPU and nccl on
+CUDA, the module is wrapped in DistributedDataParallel, only rank 0 writes files.
+
+Precision: bfloat16 autocast where the device is fast at it (`precision: auto`, decided by
+cvsd_model.precision), float32 otherwise; weights and optimizer state stay float32.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import yaml
+from torch import nn
+from tqdm import tqdm
+
+from cvsd_model.precision import resolve_precision
+from cvsd_model.train.config import TrainConfig
+from cvsd_model.train.state import load_training_state, save_training_state
+
+STATE_DIR = "state"
+CHECKPOINT_DIR = "checkpoints"
+METRICS_FILE = "metrics.csv"
+
+
+class StageTask(Protocol):
+    """What a stage provides to the trainer."""
+
+    name: str
+
+    def build_model(self) -> nn.Module:
+        """The training module; forward(batch) -> dict of scalar tensors with "total"."""
+
+    def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:
+        """Optimizer groups; a group's "lr_scale" multiplies the configured lr."""
+
+    def num_samples(self) -> int: ...
+
+    def make_batch(self, indices: list[int], rng: np.random.Generator) -> Any:
+        """A micro-batch of the given sample indices, on the CPU."""
+
+    def to_device(self, batch: Any, device: torch.device) -> Any: ...
+
+    def export(self, model: nn.Module, directory: Path, step: int) -> Path:
+        """Write the inference checkpoint of `model` (unwrapped) after `step` steps."""
+
+
+@dataclasses.dataclass
+class Distributed:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device_kind: str) -> Distributed:
+    """Join the torchrun process group if WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
+    return Distributed(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def resolve_device(name: str, dist_info: Distributed) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(name)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", dist_info.local_rank)
+    return device
+
+
+def cosine_schedule(total_steps: int, warmup_steps: int, min_lr_ratio: float):
+    """lr multiplier at step s: linear warm-up, then cosine from 1 to min_lr_ratio."""
+
+    def factor(step: int) -> float:
+        if warmup_steps and step < warmup_steps:
+            return (step + 1) / warmup_steps
+        span = max(total_steps - warmup_steps, 1)
+        progress = min(max(step - warmup_steps, 0) / span, 1.0)
+        return min_lr_ratio + (1.0 - min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return factor
+
+
+def micro_batch_seed(seed: int, global_index: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([int(seed), int(global_index)])
+
+
+def sample_indices(seed: int, num_samples: int, global_index: int, batch_size: int) -> list[int]:
+    """Samples of micro-batch `global_index`: a seeded permutation per epoch, read in order."""
+    out = []
+    for k in range(global_index * batch_size, (global_index + 1) * batch_size):
+        epoch, position = divmod(k, num_samples)
+        permutation = np.random.default_rng([int(seed), epoch, 7]).permutation(num_samples)
+        out.append(int(permutation[position]))
+    return out
+
+
+def _git_commit() -> str:
+    try:
+        here = Path(__file__).resolve().parent
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class Trainer:
+    """Runs `task` as `config` says, writing into `run_dir`."""
+
+    def __init__(self, config: TrainConfig, task: StageTask, run_dir: str | Path, *, resume: bool = False,
+                 progress: bool = True):
+        self.config = config
+        self.task = task
+        self.run_dir = Path(run_dir)
+        self.resume = resume
+        self.progress = progress
+        self.dist = setup_distributed("cuda" if config.device.startswith("cuda") or (
+            config.device == "auto" and torch.cuda.is_available()) else "cpu")
+        self.device = resolve_device(config.device, self.dist)
+        self.precision = resolve_precision(config.precision, self.device)
+        self.history: list[dict[str, float]] = []
+
+    # ---------------------------------------------------------------- set-up
+    def _build(self):
+        cfg = self.config
+        torch.manual_seed(cfg.seed)
+        model = self.task.build_model().to(self.device)
+        groups = []
+        for group in self.task.param_groups(model):
+            group = dict(group)
+            group["lr"] = cfg.optimizer.lr * group.pop("lr_scale", 1.0)
+            groups.append(group)
+        optimizer = torch.optim.AdamW(groups, lr=cfg.optimizer.lr, betas=tuple(cfg.optimizer.betas),
+                                      weight_decay=cfg.optimizer.weight_decay)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, cosine_schedule(cfg.steps, cfg.scheduler.warmup_steps, cfg.scheduler.min_lr_ratio))
+        return model, optimizer, scheduler
+
+    def _record_run(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.yaml").write_text(yaml.safe_dump(dataclasses.asdict(self.config), sort_keys=False))
+        run = {
+            "stage": self.task.name, "command": sys.argv, "commit": _git_commit(),
+            "config_files": list(getattr(self.config, "files", ())),
+            "host": platform.node(), "python": platform.python_version(), "torch": torch.__version__,
+            "device": str(self.device), "world_size": self.dist.world_size,
+            "precision": self.precision.precision, "precision_reason": self.precision.reason,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "resumed": self.resume,
+        }
+        with open(self.run_dir / "runs.jsonl", "a") as handle:
+            handle.write(json.dumps(run) + "\n")
+
+    # ---------------------------------------------------------------- loop
+    def fit(self, until: int | None = None) -> list[dict[str, float]]:
+        """Train up to `config.steps` (or stop after step `until`, as an interrupted job would:
+        the state of the last checkpoint is what a resume continues from). Returns the rows
+        logged by this call, one per step."""
+        cfg, task = self.config, self.task
+        model, optimizer, scheduler = self._build()
+        self.model = model
+        data_rng = np.random.default_rng(cfg.seed)
+        start = 0
+        state_dir = self.run_dir / STATE_DIR
+        if self.resume:
+            start = load_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler,
+                                        data_rng=data_rng).step
+        if self.dist.is_main:
+            self._record_run()
+        module = model
+        if self.dist.enabled:
+            module = nn.parallel.DistributedDataParallel(
+                model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        writer = _MetricsWriter(self.run_dir, start) if self.dist.is_main else None
+        num_samples = task.num_samples()
+        accumulation, world = cfg.grad_accumulation, self.dist.world_size
+        use_bf16 = self.precision.precision == "bfloat16"
+        bar = tqdm(total=cfg.steps, initial=start, desc=f"{task.name}", unit="step", dynamic_ncols=True,
+                   disable=not (self.progress and self.dist.is_main))
+        model.train()
+        try:
+            for step in range(start, min(cfg.steps, until if until is not None else cfg.steps)):
+                tic = time.perf_counter()
+                optimizer.zero_grad(set_to_none=True)
+                sums: dict[str, float] = {}
+                for micro in range(accumulation):
+                    g = step * world * accumulation + micro * world + self.dist.rank
+                    seed_seq = micro_batch_seed(cfg.seed, g)
+                    rng = np.random.default_rng(seed_seq)
+                    torch.manual_seed(int(seed_seq.generate_state(1, dtype=np.uint64)[0] >> 1))
+                    batch = task.to_device(task.make_batch(
+                        sample_indices(cfg.seed, num_samples, g, cfg.batch_size), rng), self.device)
+                    sync = contextlib.nullcontext()
+                    if self.dist.enabled and micro < accumulation - 1:
+                        sync = module.no_sync()
+                    with sync:
+                        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=use_bf16):
+                            terms = module(batch)
+                        (terms["total"] / accumulation).backward()
+                    for key, value in terms.items():
+                        sums[key] = sums.get(key, 0.0) + float(value.detach()) / accumulation
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                lr = optimizer.param_groups[0]["lr"]
+                optimizer.step()
+                scheduler.step()
+                done = step + 1
+                row = self._reduce(sums)
+                row.update(step=done, lr=lr, seconds=time.perf_counter() - tic)
+                self.history.append(row)
+                if writer and (done % cfg.log_every == 0 or done == cfg.steps):
+                    writer.write(row)
+                bar.update(1)
+                bar.set_postfix(loss=f"{row['total']:.4f}")
+                if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+                    self._checkpoint(model, optimizer, scheduler, data_rng, done)
+        finally:
+            bar.close()
+            if writer:
+                writer.close()
+        return self.history
+
+    def _reduce(self, sums: dict[str, float]) -> dict[str, float]:
+        """Means over ranks of the step's loss terms (every rank gets them)."""
+        if not self.dist.enabled:
+            return dict(sums)
+        keys = sorted(sums)
+        values = torch.tensor([sums[k] for k in keys], dtype=torch.float64)
+        dist.all_reduce(values)
+        return {k: float(v) / self.dist.world_size for k, v in zip(keys, values)}
+
+    def _checkpoint(self, model, optimizer, scheduler, data_rng, step: int) -> None:
+        if self.dist.is_main:
+            save_training_state(self.run_dir / STATE_DIR, step=step, model=model, optimizer=optimizer,
+                                scheduler=scheduler, data_rng=data_rng, extra={"stage": self.task.name})
+            self.task.export(model, self.run_dir / CHECKPOINT_DIR / f"step_{step:07d}", step)
+        if self.dist.enabled:
+            dist.barrier()
+
+
+class _MetricsWriter:
+    """metrics.csv (rows after the resumed step are dropped: they were never checkpointed) and
+    TensorBoard scalars under tensorboard/."""
+
+    def __init__(self, run_dir: Path, start: int):
+        self.path = run_dir / METRICS_FILE
+        self.rows: list[dict[str, str]] = []
+        if start and self.path.is_file():
+            with open(self.path, newline="") as handle:
+                self.rows = [r for r in csv.DictReader(handle) if int(r["step"]) <= start]
+        self.fields: list[str] | None = list(self.rows[0].keys()) if self.rows else None
+        self._rewrite()
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # tensorboard is a pinned dependency; a bare install still trains
+            self.tensorboard = None
+        else:
+            self.tensorboard = SummaryWriter(str(run_dir / "tensorboard"), purge_step=start + 1 if start else None)
+
+    def _rewrite(self) -> None:
+        with open(self.path, "w", newline="") as handle:
+            if self.fields:
+                out = csv.DictWriter(handle, fieldnames=self.fields)
+                out.writeheader()
+                out.writerows(self.rows)
+
+    def write(self, row: dict[str, float]) -> None:
+        if self.fields is None:
+            self.fields = ["step", "lr", "seconds"] + sorted(k for k in row if k not in ("step", "lr", "seconds"))
+            self._rewrite()
+        with open(self.path, "a", newline="") as handle:
+            csv.DictWriter(handle, fieldnames=self.fields, extrasaction="ignore").writerow(
+                {k: row[k] for k in self.fields if k in row})
+        if self.tensorboard is not None:
+            step = int(row["step"])
+            for key, value in row.items():
+                if key not in ("step",):
+                    self.tensorboard.add_scalar(key if key in ("lr", "seconds") else f"loss/{key}", value, step)
+            self.tensorboard.flush()
+
+    def close(self) -> None:
+        if self.tensorboard is not None:
+            self.tensorboard.close()
