@@ -49,6 +49,46 @@ def rotation_about_axis(axis, angle_rad: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle_rad) * K + (1 - math.cos(angle_rad)) * (K @ K)
 
 
+class _KabschRotation(torch.autograd.Function):
+    """R = V D U^T from the cross-covariance H = U S V^T (D flips the last axis when
+    det(V U^T) < 0), with the gradient of the rotation itself rather than of the SVD factors.
+
+    The SVD's own backward divides by s_i^2 - s_j^2 and is infinite for repeated singular
+    values (symmetric point sets, degenerate weights), although R is smooth there: R is the
+    special-orthogonal polar factor of H^T, whose derivative only divides by s_i d_i + s_j d_j
+    (zero only for a rank-deficient H). From R^T H^T = U D S U^T symmetric:
+        dL/dH = U Y^T V^T,  Y_ab = d_a (G_ab - G_ba) / (s_a d_a + s_b d_b),  G = D V^T (dL/dR) U,
+    with the denominator kept at least KABSCH_EPS in magnitude so a rank-deficient H gives a
+    large but finite gradient.
+    """
+
+    @staticmethod
+    def forward(ctx, H: torch.Tensor) -> torch.Tensor:
+        U, S, Vh = torch.linalg.svd(H)
+        V = Vh.transpose(-1, -2)
+        sign = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
+        sign = torch.where(sign == 0, torch.ones_like(sign), sign)
+        d = torch.cat([torch.ones_like(S[..., :2]), sign[..., None]], dim=-1)
+        R = (V * d[..., None, :]) @ U.transpose(-1, -2)
+        ctx.save_for_backward(U, S, V, d)
+        return R
+
+    @staticmethod
+    def backward(ctx, grad_R: torch.Tensor) -> torch.Tensor:
+        U, S, V, d = ctx.saved_tensors
+        G = d[..., :, None] * (V.transpose(-1, -2) @ grad_R @ U)
+        signed = S * d
+        denom = signed[..., :, None] + signed[..., None, :]
+        denom = torch.where(denom.abs() < KABSCH_EPS, torch.full_like(denom, KABSCH_EPS) * torch.where(
+            denom < 0, -1.0, 1.0), denom)
+        Y = d[..., :, None] * (G - G.transpose(-1, -2)) / denom
+        return U @ Y.transpose(-1, -2) @ V.transpose(-1, -2)
+
+
+#: Smallest magnitude of s_a d_a + s_b d_b in the Kabsch rotation's gradient.
+KABSCH_EPS = 1e-9
+
+
 def weighted_kabsch(
     source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None, eps: float = 1e-9
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -59,6 +99,8 @@ def weighted_kabsch(
     singular direction is flipped instead) and t (..., 3).
     Degenerate weights (all ~0) fall back to uniform weights so that the result stays finite
     and gradients stay defined; callers that need to know check ``weights.sum()`` themselves.
+    The gradient is that of the rotation (see _KabschRotation): finite for repeated singular
+    values. LGR at inference and Stage-2's pose loss call this same function.
     """
     if weights is None:
         weights = torch.ones(source.shape[:-1], dtype=source.dtype, device=source.device)
@@ -73,15 +115,7 @@ def weighted_kabsch(
     src_c = source - src_centroid[..., None, :]
     tgt_c = target - tgt_centroid[..., None, :]
     H = (src_c * w[..., None]).transpose(-1, -2) @ tgt_c  # (..., 3, 3) cross-covariance
-
-    U, _, Vh = torch.linalg.svd(H)
-    V = Vh.transpose(-1, -2)
-    # Reflection guard: flip the axis of the smallest singular value when det(V U^T) < 0.
-    sign = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
-    sign = torch.where(sign == 0, torch.ones_like(sign), sign)
-    D = torch.ones(*H.shape[:-2], 3, dtype=H.dtype, device=H.device)
-    D = torch.cat([D[..., :2], sign[..., None]], dim=-1)
-    R = (V * D[..., None, :]) @ U.transpose(-1, -2)
+    R = _KabschRotation.apply(H)
     t = tgt_centroid - (R @ src_centroid[..., None])[..., 0]
     return R, t
 

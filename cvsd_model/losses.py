@@ -123,3 +123,75 @@ def stage1_losses(phi_a: torch.Tensor, phi_b: torch.Tensor, z: torch.Tensor, vis
     weights = {"distill": config.w_distill, "sph": config.w_sph, "infonce": config.w_infonce, "eq": config.w_eq}
     terms["total"] = sum(weights[k] * terms[k] for k in weights)
     return terms
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 2 (paper, "End-to-End Registration Objective", Appendix A):
+#
+#     L_corr = symmetric InfoNCE (tau 0.07) over superpoint pairs positive by spatial proximity
+#              after the ground-truth transform
+#     L_pose = angle(R^T R_gt) + lambda_t ||t - t_gt||,  lambda_t 0.1, (R, t) the weighted Kabsch
+#              of the top-128 correspondences by score s_k = ReLU(C) w_k
+#     L      = L_corr + lambda_p L_pose,  lambda_p 0.5
+#
+# Where the paper is silent:
+# - positives: query superpoint i and target superpoint j are a positive pair when each is the
+#   other's nearest superpoint after T_gt (mutual spatial nearest neighbours) and they lie within
+#   `positive_radius` (default 1.0 m: about half the spacing of 1024 FPS superpoints on a KITTI
+#   scan, so a positive pair sees the same structure). Superpoints without such a partner (no
+#   overlap, or in between) get no row of their own: they only serve as negatives, in the
+#   columns of every row (all M superpoints of the other scan are candidates, as in inference);
+# - a pair with fewer than 2 positives has no L_corr (zero);
+# - the geodesic angle uses safe_arccos, radians.
+
+
+def spatial_positives(source_points: torch.Tensor, target_points: torch.Tensor, T_target_source: torch.Tensor,
+                      radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(i, j) index pairs of mutual nearest superpoints within `radius` after T_target_source."""
+    moved = source_points @ T_target_source[:3, :3].T + T_target_source[:3, 3]
+    distance = torch.cdist(moved, target_points)
+    nearest_target = distance.argmin(dim=1)
+    nearest_source = distance.argmin(dim=0)
+    rows = torch.arange(source_points.shape[0], device=source_points.device)
+    keep = (nearest_source[nearest_target] == rows) & (distance[rows, nearest_target] <= radius)
+    return rows[keep], nearest_target[keep]
+
+
+def correspondence_loss(source_features: torch.Tensor, target_features: torch.Tensor, positives_source: torch.Tensor,
+                        positives_target: torch.Tensor, temperature: float = 0.07) -> torch.Tensor:
+    """Symmetric InfoNCE: each positive source row against every target superpoint, and back."""
+    if positives_source.numel() < 2:
+        return (source_features.sum() + target_features.sum()) * 0.0
+    a = F.normalize(source_features, dim=-1)
+    b = F.normalize(target_features, dim=-1)
+    logits = a.index_select(0, positives_source) @ b.T / temperature            # (P, M_t)
+    back = b.index_select(0, positives_target) @ a.T / temperature              # (P, M_s)
+    return 0.5 * (F.cross_entropy(logits, positives_target) + F.cross_entropy(back, positives_source))
+
+
+def rotation_angle(R: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle in radians between rotations (finite gradient at 0)."""
+    trace = (R.transpose(-1, -2) @ R_gt).diagonal(dim1=-2, dim2=-1).sum(-1)
+    return safe_arccos((trace - 1.0) / 2.0)
+
+
+def pose_loss(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor,
+              translation_weight: float = 0.1) -> torch.Tensor:
+    return rotation_angle(R, R_gt) + translation_weight * torch.linalg.norm(t - t_gt, dim=-1)
+
+
+@dataclass(frozen=True)
+class Stage2LossConfig:
+    """The paper's Stage-2 objective constants (Appendix A) and the positive radius (ours)."""
+
+    temperature: float = 0.07
+    positive_radius: float = 1.0
+    pose_weight: float = 0.5
+    translation_weight: float = 0.1
+    pose_top_k: int = 128
+
+    def __post_init__(self) -> None:
+        if self.temperature <= 0 or self.positive_radius <= 0 or self.pose_top_k < 3:
+            raise ValueError("temperature and positive_radius must be > 0, pose_top_k >= 3")
+        if self.pose_weight < 0 or self.translation_weight < 0:
+            raise ValueError("pose_weight and translation_weight must be >= 0")

@@ -55,6 +55,22 @@ def select_top_k(
     return Correspondences(source_index[order], target_index[order], similarity[order], score[order])
 
 
+def match_descriptors(source, target, top_k: int, mutual: bool, weight_fn) -> Correspondences:
+    """The top-K superpoint correspondences by s = ReLU(C) * w between two Descriptors.
+
+    Candidates are mutual nearest neighbours in descriptor space (every source row's best
+    match when `mutual` is false, or when fewer than 3 mutual pairs exist: no pose fits
+    otherwise); w comes from `weight_fn(source, target, src_idx, tgt_idx)` (a backend's
+    correspondence_weights). Inference (Registrator.match) and Stage-2 training call this.
+    """
+    similarity = cosine_similarity(source.features, target.features)
+    pairs = mutual_nearest_neighbours(similarity) if mutual else nearest_neighbours(similarity)
+    if pairs[0].shape[0] < 3 and mutual:
+        pairs = nearest_neighbours(similarity)
+    weights = weight_fn(source, target, *pairs)
+    return select_top_k(*pairs, similarity[pairs], weights, top_k)
+
+
 def expand_to_patches(
     source_points: torch.Tensor, source_features: torch.Tensor,
     target_points: torch.Tensor, target_features: torch.Tensor,

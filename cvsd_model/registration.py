@@ -22,14 +22,7 @@ import torch
 from cvsd_model.config import RegistrationConfig, load_config
 from cvsd_model.descriptors.base import Descriptors, make_backend
 from cvsd_model.estimation import local_geometric_refinement, overlap_fraction, ransac_3pt
-from cvsd_model.matching import (
-    Correspondences,
-    cosine_similarity,
-    expand_to_patches,
-    mutual_nearest_neighbours,
-    nearest_neighbours,
-    select_top_k,
-)
+from cvsd_model.matching import Correspondences, expand_to_patches, match_descriptors
 
 
 @dataclass
@@ -39,6 +32,9 @@ class RegistrationResult:
     num_correspondences: int         # top-K pairs that entered RANSAC
     num_inliers: int                 # pairs within delta_lgr after LGR
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    #: How the result was computed, as text: the cvsd backend's "precision" (what ran),
+    #: "precision_requested" and "precision_reason" (Registrator.diagnostics); empty otherwise.
+    diagnostics: dict[str, str] = field(default_factory=dict)
     inlier_source_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     inlier_target_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
@@ -49,6 +45,7 @@ class RegistrationResult:
             "num_correspondences": self.num_correspondences,
             "num_inliers": self.num_inliers,
             "timings": self.timings,
+            "diagnostics": self.diagnostics,
         }
 
 
@@ -79,6 +76,15 @@ def confidence_from_inliers(num_inliers: int, midpoint: float, scale: float) -> 
     return 1.0 / (1.0 + math.exp(-(num_inliers - midpoint) / scale))
 
 
+def backend_diagnostics(backend) -> dict[str, str]:
+    """What a backend records about how it computes (the cvsd backend: its precision decision)."""
+    decision = getattr(backend, "precision_decision", None)
+    if decision is None:
+        return {}
+    return {"precision": decision.precision, "precision_requested": decision.requested,
+            "precision_reason": decision.reason}
+
+
 class Registrator:
     """Global registration with a fixed configuration and descriptor backend."""
 
@@ -87,6 +93,7 @@ class Registrator:
         self.config = config.replace(**overrides) if overrides else config
         self.device = resolve_device(self.config.device)
         self.backend = make_backend(self.config.backend, self.config)
+        self.diagnostics = backend_diagnostics(self.backend)
 
     def describe(self, points) -> Descriptors:
         """Superpoint descriptors of one cloud; compute a map's once and reuse them."""
@@ -157,6 +164,7 @@ class Registrator:
             num_correspondences=len(corr),
             num_inliers=num_inliers,
             timings=timings,
+            diagnostics=dict(self.diagnostics),
             inlier_source_points=src_xyz[mask].cpu().numpy(),
             inlier_target_points=tgt_xyz[mask].cpu().numpy(),
         )
@@ -165,12 +173,7 @@ class Registrator:
         """The top-K superpoint correspondences by s = ReLU(C) * w that RANSAC receives."""
         cfg = self.config.matching
         with torch.inference_mode():
-            similarity = cosine_similarity(src.features, tgt.features)
-            pairs = mutual_nearest_neighbours(similarity) if cfg.mutual else nearest_neighbours(similarity)
-            if pairs[0].shape[0] < 3 and cfg.mutual:
-                pairs = nearest_neighbours(similarity)  # too few mutual matches to fit a pose at all
-            weights = self.backend.correspondence_weights(src, tgt, *pairs)
-            return select_top_k(*pairs, similarity[pairs], weights, cfg.top_k)
+            return match_descriptors(src, tgt, cfg.top_k, cfg.mutual, self.backend.correspondence_weights)
 
     def _described(self, cloud, label: str, timings: dict[str, float]) -> Descriptors:
         if isinstance(cloud, Descriptors):

@@ -1,4 +1,4 @@
-# A CPU-sized variant of any stage's config (partial: merged over config/train/<stage>.yaml).
+# A CPU-sized variant of Stage 1 (partial: merged over config/train/stage1.yaml).
 # Small PTv3 and a random-weight 2-layer DINOv2 teacher with the same interface as ViT-L/14:
 # for tests, demos and pipeline checks on a laptop. Its teacher features mean nothing.
 steps: 100

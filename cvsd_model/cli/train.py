@@ -2,6 +2,8 @@
 
     cvsd-train stage1 --config config/train/stage1.yaml [--config config/train/tiny.yaml]
                       [--set steps=1000] [--output runs/stage1] [--resume]
+    cvsd-train stage2 --config config/train/stage2.yaml [--config config/train/stage2_relocalization.yaml]
+                      [--init RUN/checkpoints/step_N]
     torchrun --nproc_per_node 4 -m cvsd_model.cli.train stage1 --config ...    (DDP)
 
 `--config` may be given several times: later files are partial overrides of earlier ones.
@@ -19,12 +21,13 @@ from pathlib import Path
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cvsd-train", description=__doc__.splitlines()[0])
-    parser.add_argument("stage", choices=["stage1"], help="which training stage to run")
+    parser.add_argument("stage", choices=["stage1", "stage2"], help="which training stage to run")
     parser.add_argument("--config", action="append", default=[], metavar="FILE",
                         help="training YAML (repeatable: later files override earlier ones)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one key, e.g. --set steps=1000 (repeatable)")
     parser.add_argument("--output", help="run directory (default: output_dir of the config)")
+    parser.add_argument("--init", metavar="CKPT", help="stage2: start from this Stage-1 checkpoint (sets init)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the run directory from its state/")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -32,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from cvsd_model.checkpoint import CheckpointError
     from cvsd_model.config import ConfigError, parse_overrides
     from cvsd_model.teacher.dinov2 import TeacherError
     from cvsd_model.train.config import load_train_config, stage_config_path
@@ -40,18 +44,28 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         files = args.config or [stage_config_path(args.stage)]
-        config = load_train_config(files[0], *files[1:], **parse_overrides(args.set))
+        overrides = parse_overrides(args.set)
+        if args.init:
+            if args.stage != "stage2":
+                raise ConfigError("--init is for stage2 (Stage 1 starts from scratch)")
+            overrides["init"] = args.init
+        config = load_train_config(files[0], *files[1:], **overrides)
         if config.stage != args.stage:
             raise ConfigError(f"{files[0]} configures {config.stage}, not {args.stage}")
         run_dir = Path(args.output or config.output_dir)
         if args.resume and not (run_dir / "state").is_dir():
             raise TrainingStateError(f"--resume: no training state in {run_dir / 'state'}")
-        from cvsd_model.train.stage1 import Stage1Task
+        if args.stage == "stage1":
+            from cvsd_model.train.stage1 import Stage1Task
 
-        task = Stage1Task(config)
+            task = Stage1Task(config)
+        else:
+            from cvsd_model.train.stage2 import Stage2Task
+
+            task = Stage2Task(config)
         trainer = Trainer(config, task, run_dir, resume=args.resume, progress=not args.no_progress)
         history = trainer.fit()
-    except (ConfigError, TrainingStateError, TeacherError, ValueError, FileNotFoundError) as exc:
+    except (ConfigError, TrainingStateError, TeacherError, CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"cvsd-train: error: {exc}", file=sys.stderr)
         return 2
     if history:

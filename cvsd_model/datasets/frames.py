@@ -81,12 +81,16 @@ class PointBudget:
             raise ValueError("max_points and max_range must be >= 0 (0 disables)")
 
     def apply(self, frame: LidarCameraFrame, rng: np.random.Generator) -> LidarCameraFrame:
-        points = frame.points[np.isfinite(frame.points).all(axis=1)]
+        return replace(frame, points=self.apply_points(frame.points, rng, frame.name))
+
+    def apply_points(self, points: np.ndarray, rng: np.random.Generator, name: str = "cloud") -> np.ndarray:
+        """The budget on an (N, C) array (rows kept in their order)."""
+        points = points[np.isfinite(points).all(axis=1)]
         if self.max_range > 0:
             points = points[np.linalg.norm(points[:, :3], axis=1) <= self.max_range]
         if self.max_points and points.shape[0] > self.max_points:
             index = np.sort(rng.choice(points.shape[0], size=self.max_points, replace=False))
             points = points[index]
         if points.shape[0] == 0:
-            raise ValueError(f"frame {frame.name}: no finite point left within the point budget")
-        return replace(frame, points=points)
+            raise ValueError(f"{name}: no finite point left within the point budget")
+        return points

@@ -17,7 +17,8 @@ s_k = ReLU(C_k) * w_k and runs the same RANSAC + LGR recipe as every backend.
 Configuration (config.cvsd): checkpoint (required), voxel_size (must equal the checkpoint's),
 intensity_rule ("checkpoint" keeps the rule the network was trained with; "auto", "scale",
 "zero" override it, see cvsd_model.backbone.voxelization), intensity_scale (for "scale") and
-precision (see PRECISIONS). The network runs on config.device.
+precision (see PRECISIONS; backend.precision_decision says what runs and why). The network
+runs on config.device.
 """
 from __future__ import annotations
 
@@ -30,33 +31,14 @@ import torch.nn.functional as F
 from cvsd_model.checkpoint import load_checkpoint
 from cvsd_model.config import PRECISION_CHOICES
 from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, register_backend
+from cvsd_model.precision import PrecisionDecision, fast_bfloat16, resolve_precision  # noqa: F401 (re-exported)
 
 #: float32: exact reference arithmetic. bfloat16: torch.autocast (matmuls, convolutions and
-#: attention in bfloat16, norms and reductions in float32); ~1.8x faster on CPUs with AMX or
-#: AVX512-BF16 and on recent GPUs (descriptor cosine to float32: docs/benchmarks.md, Backbone);
-#: slow on CPUs without bfloat16 instructions. auto: bfloat16 where the device has fast
-#: bfloat16, else float32.
+#: attention in bfloat16, norms and reductions in float32); faster on CPUs with AMX-BF16 or
+#: AVX512-BF16 and on recent GPUs, slower where bfloat16 is emulated (docs/benchmarks.md,
+#: Backbone). auto: bfloat16 where the hardware runs it natively, else float32; the decision
+#: and its reason: cvsd_model.precision.resolve_precision, kept as backend.precision_decision.
 PRECISIONS = PRECISION_CHOICES
-
-
-def fast_bfloat16(device: torch.device) -> bool:
-    """Whether `device` runs bfloat16 matmuls natively (CUDA with bf16, CPU with AVX512-BF16/AMX)."""
-    if device.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
-    if device.type == "cpu":
-        try:
-            return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-        except (AttributeError, RuntimeError):
-            return False
-    return False
-
-
-def resolve_precision(name: str, device: torch.device) -> str:
-    if name not in PRECISIONS:
-        raise ValueError(f"cvsd.precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
-    if name == "auto":
-        return "bfloat16" if fast_bfloat16(device) else "float32"
-    return name
 
 NO_CHECKPOINT_HELP = (
     "the cvsd backend needs a checkpoint: set cvsd.checkpoint (or `cvsd-register --checkpoint DIR`) "
@@ -94,7 +76,8 @@ class CvsdBackend(DescriptorBackend):
                 f"cvsd.voxel_size is {cvsd.voxel_size} m but the checkpoint {self.checkpoint.path} was built "
                 f"for {trained_voxel} m voxels; set cvsd.voxel_size to {trained_voxel}"
             )
-        self.precision = resolve_precision(cvsd.precision, self.device)
+        self.precision_decision: PrecisionDecision = resolve_precision(cvsd.precision, self.device)
+        self.precision = self.precision_decision.precision  # "float32" | "bfloat16": what encode runs
         rule = cvsd.intensity_rule  # one of config.INTENSITY_RULE_CHOICES (RegistrationConfig.validate)
         if rule != "checkpoint":
             # The input rule changes no weight: swap it on the loaded network's config.
@@ -118,26 +101,42 @@ class CvsdBackend(DescriptorBackend):
     def describe(self, points: torch.Tensor) -> Descriptors:
         with torch.inference_mode():
             out = self.encode(points)
-            centroids = out.voxels.centroid
-            descriptors = out.descriptors
-            count = min(self.num_superpoints, centroids.shape[0])
-            index = _farthest_point_sampling(centroids, count)
-            features = descriptors.index_select(0, index)
-            projected = self.network.confidence_head.project(features)
-            return Descriptors(
-                points=centroids.index_select(0, index),
-                features=features,
-                num_input_points=int(points.shape[0]),
-                extras={"projected": projected, "dense_points": centroids, "dense_features": descriptors},
-            )
+            return superpoint_descriptors(self.network, out.descriptors, out.voxels.centroid,
+                                          self.num_superpoints, int(points.shape[0]))
 
     def correspondence_weights(self, source: Descriptors, target: Descriptors, src_idx: torch.Tensor,
                                tgt_idx: torch.Tensor) -> torch.Tensor:
-        if "projected" not in source.extras or "projected" not in target.extras:
-            raise ValueError("confidence weights need Descriptors made by the cvsd backend "
-                             "(extras['projected'] is missing)")
         with torch.inference_mode():
-            head = self.network.confidence_head
-            src = source.extras["projected"].to(self.device).index_select(0, src_idx.to(self.device))
-            tgt = target.extras["projected"].to(self.device).index_select(0, tgt_idx.to(self.device))
-            return head(src, tgt).to(source.features.device)
+            weights = confidence_weights(self.network.confidence_head, source.to(self.device),
+                                         target.to(self.device), src_idx.to(self.device), tgt_idx.to(self.device))
+            return weights.to(source.features.device)
+
+
+def superpoint_descriptors(network, descriptors: torch.Tensor, centroids: torch.Tensor, num_superpoints: int,
+                           num_input_points: int) -> Descriptors:
+    """One cloud's Descriptors from its voxel descriptors (V, d) and centroids (V, 3): FPS picks
+    the superpoints among the centroids, and W_c g is precomputed for the confidence head.
+
+    The cvsd backend (under inference_mode) and Stage-2 training (with gradients through the
+    features and W_c) both build their superpoints here.
+    """
+    count = min(int(num_superpoints), int(centroids.shape[0]))
+    index = _farthest_point_sampling(centroids.detach(), count)
+    features = descriptors.index_select(0, index)
+    projected = network.confidence_head.project(features)
+    return Descriptors(
+        points=centroids.index_select(0, index),
+        features=features,
+        num_input_points=int(num_input_points),
+        extras={"projected": projected, "dense_points": centroids, "dense_features": descriptors},
+    )
+
+
+def confidence_weights(head, source: Descriptors, target: Descriptors, src_idx: torch.Tensor,
+                       tgt_idx: torch.Tensor) -> torch.Tensor:
+    """w_k = c_eta([W_c g_q || W_c g_t]) for candidate pairs (src_idx[k], tgt_idx[k])."""
+    if "projected" not in source.extras or "projected" not in target.extras:
+        raise ValueError("confidence weights need Descriptors made by the cvsd backend "
+                         "(extras['projected'] is missing)")
+    return head(source.extras["projected"].index_select(0, src_idx),
+                target.extras["projected"].index_select(0, tgt_idx))

@@ -11,12 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from cvsd_model.config import ConfigError, _deep_merge, _expand_dotted, _read_yaml, from_dict
-from cvsd_model.losses import Stage1LossConfig
+from cvsd_model.losses import Stage1LossConfig, Stage2LossConfig
 from cvsd_model.network import NetworkConfig
 from cvsd_model.teacher.dinov2 import TeacherConfig
 
 TRAIN_CONFIG_DIR = Path(__file__).resolve().parents[1] / "defaults" / "train"
-STAGES = ("stage1",)
+STAGES = ("stage1", "stage2")
 PRECISIONS = ("auto", "float32", "bfloat16")
 
 
@@ -80,6 +80,8 @@ class LossSection:
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """What every stage's file holds; the Trainer reads only these keys."""
+
     stage: str
     output_dir: str
     seed: int
@@ -95,9 +97,6 @@ class TrainConfig:
     scheduler: SchedulerConfig
     network: dict
     data: DataConfig
-    augment: AugmentConfig
-    teacher: TeacherSection
-    loss: LossSection
 
     def network_config(self) -> NetworkConfig:
         try:
@@ -124,13 +123,23 @@ class TrainConfig:
             (isinstance(self.data.sources, list) and all(isinstance(s, dict) and "name" in s for s in self.data.sources),
              "data.sources must be a list of mappings, each with a dataset `name`"),
             (self.data.max_points >= 0 and self.data.max_range >= 0, "data.max_points and max_range must be >= 0"),
-            (self.augment.max_rotation_deg >= 0 and self.augment.max_translation >= 0,
-             "augment ranges must be >= 0"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)
         self.network_config()
+
+
+@dataclass(frozen=True)
+class Stage1Config(TrainConfig):
+    augment: AugmentConfig
+    teacher: TeacherSection
+    loss: LossSection
+
+    def validate(self) -> None:
+        super().validate()
+        if self.augment.max_rotation_deg < 0 or self.augment.max_translation < 0:
+            raise ConfigError("augment ranges must be >= 0")
         try:
             self.loss.build()
             self.teacher.build("cpu")
@@ -138,18 +147,82 @@ class TrainConfig:
             raise ConfigError(str(exc)) from exc
 
 
+@dataclass(frozen=True)
+class MatchingSection:
+    num_superpoints: int
+    top_k: int
+    mutual: bool
+
+
+@dataclass(frozen=True)
+class Stage2AugmentConfig:
+    dropout_p: float
+    dropout_rho_min: float
+    dropout_min_points: int
+    query_yaw_deg: float
+    query_tilt_deg: float
+
+
+@dataclass(frozen=True)
+class Stage2LossSection:
+    temperature: float
+    positive_radius: float
+    pose_weight: float
+    translation_weight: float
+    pose_top_k: int
+
+    def build(self) -> Stage2LossConfig:
+        return Stage2LossConfig(**self.__dict__)
+
+
+@dataclass(frozen=True)
+class Stage2Config(TrainConfig):
+    variant: str
+    init: str
+    trunk_lr_scale: float
+    matching: MatchingSection
+    augment: Stage2AugmentConfig
+    loss: Stage2LossSection
+
+    def validate(self) -> None:
+        super().validate()
+        a = self.augment
+        checks = [
+            (self.trunk_lr_scale >= 0, "trunk_lr_scale must be >= 0"),
+            (self.matching.num_superpoints >= 3 and self.matching.top_k >= 3,
+             "matching.num_superpoints and top_k must be >= 3"),
+            (0 <= a.dropout_p <= 1 and 0 <= a.dropout_rho_min <= 1 and a.dropout_min_points >= 0,
+             "augment.dropout_p and dropout_rho_min must lie in [0, 1], dropout_min_points >= 0"),
+            (0 <= a.query_yaw_deg <= 180 and 0 <= a.query_tilt_deg <= 90,
+             "augment.query_yaw_deg must lie in [0, 180], query_tilt_deg in [0, 90]"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+        try:
+            self.loss.build()
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+
+
+CONFIG_CLASSES = {"stage1": Stage1Config, "stage2": Stage2Config}
+
+
 def stage_config_path(stage: str) -> Path:
     return TRAIN_CONFIG_DIR / f"{stage}.yaml"
 
 
-def load_train_config(path: str | Path, *partials: str | Path, **overrides: Any) -> TrainConfig:
+def load_train_config(path: str | Path, *partials: str | Path, **overrides: Any) -> "Stage1Config | Stage2Config":
     """The stage file at `path`, then each partial file, then dotted `overrides`."""
     files = [Path(path), *(Path(p) for p in partials)]
     data: dict[str, Any] = {}
     for file in files:
         data = _deep_merge(data, _read_yaml(file))
     data = _deep_merge(data, _expand_dotted(overrides))
-    config = from_dict(TrainConfig, data)
+    stage = data.get("stage")
+    if stage not in CONFIG_CLASSES:
+        raise ConfigError(f"{files[0]}: stage must be one of {', '.join(STAGES)}, got {stage!r}")
+    config = from_dict(CONFIG_CLASSES[stage], data)
     config.validate()
     # The files it was read from, recorded in the run directory (an attribute, not a YAML key).
     object.__setattr__(config, "files", tuple(str(f) for f in files))

@@ -35,7 +35,7 @@ from cvsd_model.losses import Stage1LossConfig, stage1_losses
 from cvsd_model.network import CvsdNetwork, NetworkConfig
 from cvsd_model.teacher.dinov2 import DinoV2Teacher
 from cvsd_model.teacher.lifting import LiftedFeatures, ViewFeatures, lift_features
-from cvsd_model.train.config import TrainConfig
+from cvsd_model.train.config import Stage1Config
 
 PROJECTOR_FILE = "stage1_projector.safetensors"
 
@@ -100,7 +100,7 @@ class Stage1Task:
 
     name = "stage1"
 
-    def __init__(self, config: TrainConfig, frames: Sequence[LidarCameraFrame] | None = None,
+    def __init__(self, config: Stage1Config, frames: Sequence[LidarCameraFrame] | None = None,
                  teacher: DinoV2Teacher | None = None, data_labels: Sequence[str] | None = None):
         self.config = config
         if frames is None:

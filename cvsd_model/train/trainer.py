@@ -67,6 +67,10 @@ class StageTask(Protocol):
 
     def num_samples(self) -> int: ...
 
+    # Optional: sample_indices(global_micro_batch, batch_size) -> list of sample keys, for a
+    # stage with its own sampling plan (Stage 2's per-epoch source balancing); None or absent:
+    # a seeded permutation of range(num_samples()) per epoch.
+
     def make_batch(self, indices: list[int], rng: np.random.Generator) -> Any:
         """A micro-batch of the given sample indices, on the CPU."""
 
@@ -229,8 +233,10 @@ class Trainer:
                     seed_seq = micro_batch_seed(cfg.seed, g)
                     rng = np.random.default_rng(seed_seq)
                     torch.manual_seed(int(seed_seq.generate_state(1, dtype=np.uint64)[0] >> 1))
-                    batch = task.to_device(task.make_batch(
-                        sample_indices(cfg.seed, num_samples, g, cfg.batch_size), rng), self.device)
+                    indices = getattr(task, "sample_indices", lambda *_: None)(g, cfg.batch_size)
+                    if indices is None:
+                        indices = sample_indices(cfg.seed, num_samples, g, cfg.batch_size)
+                    batch = task.to_device(task.make_batch(indices, rng), self.device)
                     sync = contextlib.nullcontext()
                     if self.dist.enabled and micro < accumulation - 1:
                         sync = module.no_sync()
