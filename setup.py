@@ -45,6 +45,7 @@ setup(
             "cvsd-model = cvsd_model.cli.model:main",
             "cvsd-train = cvsd_model.cli.train:main",
             "cvsd-viz = cvsd_model.cli.viz:main",
+            "cvsd-eval = cvsd_model.cli.eval:main",
             "cvsd-bag = cvsd_ros.bag:main",
             "cvsd-demo = cvsd_ros.demo:main",
             "register_node = cvsd_ros.register_node:main",
