@@ -74,6 +74,8 @@ def test_overfit_on_real_frames_loss_halves_and_student_moves_toward_teacher(fra
         assert end[term] < start[term], (term, start, end)
     assert len(history) == 100
     end_cos = [distillation_agreement(trainer.model, task, f)[1].mean().item() for f in held_out]
+    print(f"stage1 overfit: total {start['total']:.3f} -> {end['total']:.3f}; held-out cosine "
+          f"{[round(c, 3) for c in start_cos]} -> {[round(c, 3) for c in end_cos]}")
     # Held-out points (never trained on) agree more with the teacher in every frame.
     assert all(e > s + 0.1 for s, e in zip(start_cos, end_cos)), (start_cos, end_cos)
     # The checkpoint is labelled and loads into the cvsd backend.

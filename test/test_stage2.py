@@ -157,6 +157,7 @@ def test_short_run_on_real_pairs_raises_the_inlier_ratio_on_held_out_pairs(kitti
     trainer = Trainer(config, task, tmp_path / "run", progress=False)
     history = trainer.fit()
     after = [correspondence_inlier_ratio(trainer.model.network, p, 512, 512) for p in held_out]
+    print(f"stage2 short run: held-out inlier ratio {before} -> {after}")
     assert np.mean(after) > np.mean(before) + 0.02, (before, after)
     assert np.mean([r["total"] for r in history[-10:]]) < np.mean([r["total"] for r in history[:10]])
     # The checkpoint is a stage2 checkpoint that the cvsd backend runs.

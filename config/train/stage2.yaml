@@ -25,7 +25,8 @@ scheduler:
 network: {}                      # {} = the init checkpoint's architecture, or the paper's from scratch
 data:
   sources:                       # pair sources (cvsd_model.datasets.pairs), balanced per epoch
-    - {name: kitti, root: data/kitti/odometry/dataset, poses: data/kitti/odometry/dataset/poses, sequences: ["00", "01", "02", "03", "04", "05", "06", "07"]}
+    # icp_cache: FILE refines the official KITTI ground truth by ICP (cached); "" keeps the official poses
+    - {name: kitti, root: data/kitti/odometry/dataset, poses: data/kitti/odometry/dataset/poses, sequences: ["00", "01", "02", "03", "04", "05", "06", "07"], icp_cache: ""}
     - {name: nuscenes, dataroot: data/nuscenes, version: v1.0-trainval, split: train}
   max_points: 0                  # point budget per scan, 0 = all (paper silent)
   max_range: 0.0

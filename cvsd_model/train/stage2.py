@@ -75,9 +75,13 @@ def _source_from_spec(spec: dict, seed: int):
         return pair_sources.PairDataset(args["path"], args.get("root", Path(args["path"]).parent),
                                         max_points=args.get("max_points"), seed=seed)
     if name == "kitti":
+        # icp_cache: refine the official ground truth by ICP (GeoTransformer practice), cached there.
         root = Path(args.pop("root"))
+        icp_cache = args.pop("icp_cache", "")
         records = pairs.kitti_pairs(args.pop("poses", root / "poses"), args.pop("sequences", None),
                                     calib=args.pop("calib", root), scans_root=root, **args)
+        if icp_cache:
+            records = pairs.refine_pair_list(records, root, icp_cache)
         return pair_sources.PairDataset(records, root, seed=seed)
     if name == "nuscenes":
         root = Path(args["dataroot"])
