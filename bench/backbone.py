@@ -14,11 +14,18 @@ loaded model, and the parameter count. With CUDA available the same runs are add
 float32 vs bfloat16) and how close the bfloat16 descriptors are to the float32 ones; it is
 stored under "profile" in the results file and rendered below the tables.
 
+Every row records the machine it ran on: the CPU model, its bfloat16-relevant flags (avx2,
+avx512f, avx512_bf16, amx_tile, amx_bf16 from /proc/cpuinfo) and what `cvsd.precision: auto`
+runs there and why (cvsd_model.precision). Rows are labelled by machine (A, B, ...; "?" for
+rows that recorded none) and a paragraph sets float32 against bfloat16 per machine, so that a
+reader can tell which rows apply to their CPU.
+
 Weights are randomly initialised (the network is UNTRAINED): timing and memory do not depend
 on the weight values, only on the architecture and the scan.
 
     .venv/bin/python bench/backbone.py                       # all, rewrites the Backbone section of docs/benchmarks.md
     .venv/bin/python bench/backbone.py --scans kitti --threads 2 --precisions float32 --no-write
+    .venv/bin/python bench/backbone.py --no-encode --threads 1     # registration rows only, 1 thread
     .venv/bin/python bench/backbone.py --profile                  # profile only (no timing rows)
     .venv/bin/python bench/backbone.py --from-json                # re-render from bench/results/backbone.json
 """
@@ -41,6 +48,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from cvsd_model.eval.report import write_markdown_section  # noqa: E402
+from cvsd_model.precision import RECORDED_CPU_FLAGS  # noqa: E402
 
 SCANS = {
     "kitti": ("kitti_odometry_00/velodyne/000000.bin", "KITTI 00/000000 (HDL-64E)"),
@@ -64,30 +72,33 @@ def _peak_rss_bytes() -> int:
 
 
 def environment() -> dict:
-    """What a worker records about the machine it ran on (stored in every row)."""
+    """What a worker records about the machine it ran on (stored in every row): the CPU, its
+    bfloat16-relevant flags (cvsd_model.precision.RECORDED_CPU_FLAGS: True/False, None where
+    they cannot be read) and what `cvsd.precision: auto` runs on this CPU and why."""
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as handle:
-            cpu = next((line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return {"cpu": cpu, "cpu_count": os.cpu_count(), "system": platform.system(), "torch": torch.__version__,
-            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}
+    from cvsd_model.precision import read_cpu_facts, resolve_precision
+
+    facts = read_cpu_facts()
+    auto = resolve_precision("auto", "cpu")
+    return {"cpu": facts.model or platform.machine(), "cpu_count": os.cpu_count(), "system": platform.system(),
+            "torch": torch.__version__, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+            "cpu_flags": facts.flag_table(), "cpu_flags_source": facts.source,
+            "cpu_auto_precision": auto.precision, "cpu_auto_reason": auto.reason}
 
 
 def worker_encode(spec: dict) -> dict:
     import torch
 
-    from cvsd_model.descriptors.cvsd import resolve_precision
     from cvsd_model.io import read_points
     from cvsd_model.network import CvsdNetwork
+    from cvsd_model.precision import resolve_precision
 
     torch.set_num_threads(spec["threads"])
     device = torch.device(spec["device"])
     # What the cvsd backend runs for this cvsd.precision ("auto" -> bfloat16 or float32 on this device).
-    precision = resolve_precision(spec["precision"], device)
+    decision = resolve_precision(spec["precision"], device)
+    precision = decision.precision
     torch.manual_seed(0)
     network = CvsdNetwork().eval().to(device)
     points = torch.from_numpy(read_points(spec["path"])).to(device)
@@ -115,6 +126,7 @@ def worker_encode(spec: dict) -> dict:
         **spec,
         "precision": precision,
         **({"requested_precision": spec["precision"]} if precision != spec["precision"] else {}),
+        "precision_reason": decision.reason,
         "environment": environment(),
         "points": int(points.shape[0]),
         "voxels": out.voxels.num_voxels,
@@ -152,11 +164,13 @@ def worker_registration(spec: dict) -> dict:
         registrator.register(source, target)  # warm-up
         runs = []
         for _ in range(spec["repeats"]):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             result = registrator.register(source, target)
-            runs.append({"wall_s": time.perf_counter() - t0, "timings": result.timings})
+            runs.append({"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                         "timings": result.timings, "diagnostics": result.diagnostics})
     return {**spec, "precision": precision,
             **({"requested_precision": spec["precision"]} if precision != spec["precision"] else {}),
+            "precision_reason": registrator.diagnostics.get("precision_reason", ""),
             "environment": environment(), "runs": runs, "peak_rss": _peak_rss_bytes()}
 
 
@@ -192,9 +206,9 @@ def worker_profile(spec: dict) -> dict:
     import torch.nn.functional as F
     from torch.profiler import ProfilerActivity, profile
 
-    from cvsd_model.descriptors.cvsd import fast_bfloat16, resolve_precision
     from cvsd_model.io import read_points
     from cvsd_model.network import CvsdNetwork
+    from cvsd_model.precision import fast_bfloat16, resolve_precision
 
     torch.set_num_threads(spec["threads"])
     device = torch.device("cpu")
@@ -236,15 +250,19 @@ def worker_profile(spec: dict) -> dict:
         "cosine_min": float(cosine.min()),
         "cosine_mean": float(cosine.mean()),
         "fast_bfloat16": fast_bfloat16(device),
-        "auto_precision": resolve_precision("auto", device),
+        "auto_precision": resolve_precision("auto", device).precision,
+        "auto_reason": resolve_precision("auto", device).reason,
         "groups": {name: list(keys) for name, keys in PROFILE_GROUPS},
         "profiles": profiles,
     }
 
 
 def record_key(record: dict) -> tuple:
+    """A configuration on a machine: rows of the same configuration measured on machines with
+    different recorded environments (CPU, CPU flags, ...) are kept side by side."""
     kind = "encode" if "scan" in record else "registration"
-    return (kind, record.get("scan", ""), record["device"], record["precision"], record["threads"])
+    return (kind, record.get("scan", ""), record["device"], record["precision"], record["threads"],
+            machine_key(record) or "")
 
 
 # The results file is a JSON list: one row per measured configuration, and at most one element
@@ -269,7 +287,8 @@ def load_profile(path: Path) -> dict | None:
 
 
 def store_result(path: Path, record: dict) -> None:
-    """Add `record` to the results file, replacing an earlier run of the same configuration."""
+    """Add `record` to the results file, replacing an earlier run of the same configuration on
+    the same machine."""
     rows = [r for r in load_results(path) if record_key(r) != record_key(record)]
     _write_file(path, rows + [record], load_profile(path))
 
@@ -282,7 +301,8 @@ def store_profile(path: Path, profile: dict) -> None:
 def ordered(records: list[dict]) -> list[dict]:
     scans = list(SCANS)
     return sorted(records, key=lambda r: (r["device"] != "cpu", r["precision"] != "float32", r["threads"],
-                                          scans.index(r["scan"]) if "scan" in r else 0))
+                                          scans.index(r["scan"]) if "scan" in r else 0,
+                                          machine_key(r) is None, r.get("date", "")))
 
 
 def wait_for_quiet(max_load: float | None, patience: float) -> float:
@@ -327,27 +347,128 @@ def distinct(values) -> str:
     return "/".join(str(v) for v in sorted(set(values)))
 
 
-def describe_machine(records: list[dict]) -> str:
+def machine_key(record: dict) -> str | None:
+    """The machine a row was measured on: its recorded environment (None: not recorded)."""
+    env = record.get("environment")
+    return json.dumps(env, sort_keys=True) if env else None
+
+
+def machine_labels(records: list[dict]) -> dict[str, str]:
+    """A letter per recorded machine (A, B, ...), in the order of the rows."""
+    labels: dict[str, str] = {}
+    for r in records:
+        key = machine_key(r)
+        if key is not None and key not in labels:
+            labels[key] = chr(ord("A") + len(labels))
+    return labels
+
+
+def machine_of(record: dict, labels: dict[str, str]) -> str:
+    return labels.get(machine_key(record) or "", "?")
+
+
+def flags_text(env: dict) -> str:
+    """The bfloat16-relevant CPU flags a row recorded: "avx512f yes, avx512_bf16 no, ..."."""
+    flags = env.get("cpu_flags")
+    if not flags:
+        return "CPU flags not recorded"
+    order = {flag: i for i, flag in enumerate(RECORDED_CPU_FLAGS)}
+    shown = ", ".join(f"{flag} {'?' if present is None else 'yes' if present else 'no'}"
+                      for flag, present in sorted(flags.items(), key=lambda item: order.get(item[0], len(order))))
+    return f"CPU flags {shown} ({env.get('cpu_flags_source', '?')})"
+
+
+def describe_machine(records: list[dict], labels: dict[str, str]) -> str:
     """What the rows record about the machine(s) they were measured on, nothing more."""
     parts = []
-    envs = {}
+    envs: dict[str, list[dict]] = {}
     for r in records:
-        if "environment" in r:
-            envs.setdefault(json.dumps(r["environment"], sort_keys=True), []).append(r)
+        key = machine_key(r)
+        if key is not None:
+            envs.setdefault(key, []).append(r)
     for key, rows in envs.items():
         env = json.loads(key)
         omp = env.get("omp_wait_policy") or "unset (libgomp default)"
-        parts.append(f"{len(rows)} row(s): {env.get('cpu')}, {env.get('cpu_count')} CPU cores, "
-                     f"{env.get('system')}, torch {env.get('torch')}, OMP_WAIT_POLICY={omp}")
-    bare = [r for r in records if "environment" not in r]
+        auto = f"; `cvsd.precision: auto` here: {env['cpu_auto_reason']}" if "cpu_auto_reason" in env else ""
+        parts.append(f"machine {labels[key]}, {len(rows)} row(s): {env.get('cpu')}, {env.get('cpu_count')} CPU cores, "
+                     f"{env.get('system')}, torch {env.get('torch')}, OMP_WAIT_POLICY={omp}; {flags_text(env)}{auto}")
+    bare = [r for r in records if machine_key(r) is None]
     if bare:
         dates = ", ".join(sorted({r.get("date", "?")[:10] for r in bare}))
-        parts.append(f"{len(bare)} row(s) (measured {dates}) do not record the machine beyond device, "
-                     f"thread count and load")
+        parts.append(f"machine ?, {len(bare)} row(s) (measured {dates}): the machine (CPU model and flags included) "
+                     f"is not recorded beyond device, thread count and load")
     gpus = sorted({r["gpu_name"] for r in records if "gpu_name" in r})
     devices = distinct(r["device"] for r in records)
     return (f"Machine as recorded in the rows: " + "; ".join(parts) + f". Devices measured: {devices}"
             + (f" ({', '.join(gpus)})" if gpus else "") + ".")
+
+
+def _ratio(float32_s: float, bfloat16_s: float) -> str:
+    if bfloat16_s > float32_s:
+        return f"bfloat16 {bfloat16_s / float32_s:.2f}x slower"
+    return f"bfloat16 {float32_s / bfloat16_s:.2f}x faster"
+
+
+#: A row whose median wall time exceeds its median CPU time per thread by more than this factor
+#: ran with its threads waiting for cores that other jobs had (clean rows: 1.0-1.05).
+CONTENDED = 1.3
+
+
+def contended(record: dict) -> bool:
+    wall, cpu = statistics.median(record["wall_s"]), statistics.median(record["cpu_s"])
+    return wall > CONTENDED * cpu / record["threads"]
+
+
+def precision_paragraph(encode: list[dict], registration: list[dict], labels: dict[str, str]) -> str:
+    """Per recorded machine, float32 against bfloat16 on the same scan and thread count, with the
+    machine's CPU flags: which rows apply to a reader's CPU."""
+    sentences = []
+    for key, label in labels.items():
+        env = json.loads(key)
+        rows = [r for r in encode if machine_key(r) == key and r["device"] == "cpu" and "error" not in r]
+        regs = [r for r in registration if machine_key(r) == key and r["device"] == "cpu" and "error" not in r]
+        pairs = []
+        for scan in SCANS:
+            for t in sorted({r["threads"] for r in rows}):
+                by = {r["precision"]: r for r in rows if r["scan"] == scan and r["threads"] == t}
+                if "float32" in by and "bfloat16" in by:
+                    f, b = statistics.median(by["float32"]["wall_s"]), statistics.median(by["bfloat16"]["wall_s"])
+                    bad = [p for p in ("float32", "bfloat16") if contended(by[p])]
+                    if bad:
+                        detail = ", ".join(f"{p} {statistics.median(by[p]['wall_s']):.2f} s wall against "
+                                           f"{statistics.median(by[p]['cpu_s']):.2f} s CPU time over {t} threads"
+                                           for p in bad)
+                        pairs.append(f"{SCANS[scan][1]} forward, {t} thread(s): not compared, other jobs held the "
+                                     f"cores ({detail})")
+                        continue
+                    pairs.append(f"{SCANS[scan][1]} forward, {t} thread(s): float32 {f:.2f} s, bfloat16 {b:.2f} s "
+                                 f"({_ratio(f, b)})")
+        for t in sorted({r["threads"] for r in regs}):
+            runs = {r["precision"]: registration_run(r) for r in regs if r["threads"] == t}
+            by = {p: run["timings"] for p, run in runs.items()}
+            if "float32" in by and "bfloat16" in by:
+                bad = [p for p, run in runs.items() if "cpu_s" in run and run["wall_s"] > CONTENDED * run["cpu_s"] / t]
+                if bad:
+                    pairs.append(f"`Registrator.describe`, {t} thread(s): not compared, other jobs held the cores "
+                                 f"({', '.join(bad)})")
+                    continue
+                f = [by["float32"].get(k, 0.0) for k in ("describe_source", "describe_target")]
+                b = [by["bfloat16"].get(k, 0.0) for k in ("describe_source", "describe_target")]
+                pairs.append(f"`Registrator.describe` of KITTI 000000 / 000001 (the registration table), {t} "
+                             f"thread(s): float32 {f[0]:.2f} / {f[1]:.2f} s, bfloat16 {b[0]:.2f} / {b[1]:.2f} s "
+                             f"({_ratio(sum(f), sum(b))})")
+        if not pairs:
+            continue
+        auto = f"; `auto` runs {env['cpu_auto_precision']} there" if "cpu_auto_precision" in env else ""
+        sentences.append(f"Machine {label} ({env.get('cpu')}; {flags_text(env)}): " + "; ".join(pairs) + f"{auto}.")
+    if not sentences:
+        return ""
+    return ("Which precision rows apply to your CPU: bfloat16 is native where "
+            "`grep -o -E 'avx512_bf16|amx_bf16' /proc/cpuinfo` prints a flag (AVX512-BF16 or AMX); there "
+            "`cvsd.precision: auto` runs bfloat16, elsewhere float32 (CUDA: bfloat16 from compute capability 8.0), "
+            "because emulated bfloat16 is slower than float32 (`cvsd_model/precision.py`; the decision and its "
+            "reason are logged once per process and kept in every registration's `diagnostics` and in the node's "
+            "/diagnostics). Rows of machine ? recorded no CPU flags and cannot be placed. " + " ".join(sentences))
 
 
 def profile_paragraph(profile: dict) -> str:
@@ -366,7 +487,14 @@ def profile_paragraph(profile: dict) -> str:
                        for group, seconds in f32["groups_s"].items() if b16["groups_s"].get(group))
     ratios += f", all {f32['self_cpu_s'] / b16['self_cpu_s']:.1f}x"
 
-    fast = profile["fast_bfloat16"]
+    if "cpu_flags" in env:
+        auto_note = (f"{flags_text(env)}; `cvsd.precision: auto` here: "
+                     f"{profile.get('auto_reason', env.get('cpu_auto_reason', ''))}.")
+    else:
+        auto_note = (f"This run recorded no CPU flags; the `auto` -> {profile['auto_precision']} it reported came "
+                     f"from the check used then, `torch.ops.mkldnn._is_mkldnn_bf16_supported()`, which is True on "
+                     f"any AVX-512 CPU, native bfloat16 or not (issue 14), so it does not say whether that CPU has "
+                     f"native bfloat16.")
     return (
         f"Where the time goes (`{profile['command']}`, {profile['date']}; {SCANS[profile['scan']][1]}, "
         f"{profile['points']:,} points, {profile['voxels']:,} voxels, {profile['threads']} thread, random weights "
@@ -383,8 +511,7 @@ def profile_paragraph(profile: dict) -> str:
         f"bfloat16 vs float32 descriptors, per voxel, both L2-normalised"
         f"{'' if profile['same_voxels'] else ' (WARNING: the two runs made different voxels)'}: cosine min "
         f"{profile['cosine_min']:.4f}, mean {profile['cosine_mean']:.5f}. "
-        f"`fast_bfloat16(cpu)` is {fast} on this machine, so `cvsd.precision: auto` (the default) resolves to "
-        f"{profile['auto_precision']} here. Raw numbers (and the top ops): `\"profile\"` in "
+        f"{auto_note} Raw numbers (and the top ops): `\"profile\"` in "
         f"`bench/results/backbone.json`."
     )
 
@@ -394,6 +521,7 @@ def gib(n: float) -> float:
 
 
 def report(encode: list[dict], registration: list[dict], meta: dict, profile: dict | None = None) -> str:
+    labels = machine_labels(encode + registration)
     cores = {r["environment"]["cpu_count"] for r in encode + registration if "environment" in r}
     if len(cores) == 1 and all("environment" in r for r in encode + registration):
         n = cores.pop()
@@ -402,8 +530,8 @@ def report(encode: list[dict], registration: list[dict], meta: dict, profile: di
         load_note = "above about the number of cores minus one, other jobs compete for them"
     lines = [
         f"Commands: `{meta['command']}`; raw rows in `bench/results/backbone.json` (measured {meta['date']}; "
-        f"a run replaces the rows of the configurations it measures). "
-        f"{meta['machine']}",
+        f"a run replaces the rows of the configurations it measures on the same machine). "
+        f"{describe_machine(encode + registration, labels)}",
         "",
         f"Network: the paper's PTv3 student (Table A1 + PTv3 defaults: encoder channels (32, 64, 128, 256, 512), "
         f"depths (2, 2, 2, 6, 2), patch 1024, 0.1 m voxels) with the 128-d descriptor head; the forward runs "
@@ -417,15 +545,15 @@ def report(encode: list[dict], registration: list[dict], meta: dict, profile: di
         f"process's peak RSS (CPU) or `max_memory_allocated` (GPU); \"+forward\" is what the forward adds to "
         f"the loaded model.",
         "",
-        "| scan | points | voxels | device | precision | threads | load | forward [s] | CPU time [s] | points/s "
-        "| voxels/s | peak memory [GiB] (+forward) |",
-        "|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| scan | points | voxels | device | machine | precision | threads | load | forward [s] | CPU time [s] "
+        "| points/s | voxels/s | peak memory [GiB] (+forward) |",
+        "|---|---:|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in encode:
         label = SCANS[r["scan"]][1]
         if "error" in r:
-            lines.append(f"| {label} | | | {r['device']} | {r['precision']} | {r['threads']} | {r['load']:.1f} "
-                         f"| error: {r['error']} | | | | |")
+            lines.append(f"| {label} | | | {r['device']} | {machine_of(r, labels)} | {r['precision']} | {r['threads']} "
+                         f"| {r['load']:.1f} | error: {r['error']} | | | | |")
             continue
         med, best = statistics.median(r["wall_s"]), min(r["wall_s"])
         if r["device"].startswith("cuda"):
@@ -435,7 +563,8 @@ def report(encode: list[dict], registration: list[dict], meta: dict, profile: di
             mem = f"{gib(r['peak_rss']):.2f} (+{gib(r['peak_rss'] - r['base_rss']):.2f})"
             device = "cpu"
         cpu = statistics.median(r["cpu_s"])
-        lines.append(f"| {label} | {r['points']:,} | {r['voxels']:,} | {device} | {r['precision']} | {r['threads']} | "
+        lines.append(f"| {label} | {r['points']:,} | {r['voxels']:,} | {device} | {machine_of(r, labels)} | "
+                     f"{r['precision']} | {r['threads']} | "
                      f"{r['load']:.1f} | {med:.2f} ({best:.2f}) | {cpu:.2f} | {r['points'] / med:,.0f} | "
                      f"{r['voxels'] / med:,.0f} | {mem} |")
     if registration:
@@ -446,30 +575,33 @@ def report(encode: list[dict], registration: list[dict], meta: dict, profile: di
             f"then {meta['registration_repeats']} timed; total and stages from the same run, the median_low "
             "of the timed runs):",
             "",
-            "| device | precision | threads | load | total [s] | encode source [s] | encode target [s] | match [s] "
-            "| RANSAC [s] | LGR [s] | peak RSS [GiB] |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "| device | machine | precision | threads | load | total [s] | encode source [s] | encode target [s] "
+            "| match [s] | RANSAC [s] | LGR [s] | peak RSS [GiB] |",
+            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in registration:
             if "error" in r:
-                lines.append(f"| {r['device']} | {r['precision']} | {r['threads']} | {r['load']:.1f} "
-                             f"| error: {r['error']} | | | | | | |")
+                lines.append(f"| {r['device']} | {machine_of(r, labels)} | {r['precision']} | {r['threads']} "
+                             f"| {r['load']:.1f} | error: {r['error']} | | | | | | |")
                 continue
             run = registration_run(r)
             pick = run["timings"]
-            lines.append(f"| {r['device']} | {r['precision']} | {r['threads']} | {r['load']:.1f} | "
-                         f"{run['wall_s']:.2f} | "
+            lines.append(f"| {r['device']} | {machine_of(r, labels)} | {r['precision']} | {r['threads']} | "
+                         f"{r['load']:.1f} | {run['wall_s']:.2f} | "
                          f"{pick.get('describe_source', 0):.2f} | {pick.get('describe_target', 0):.2f} | "
                          f"{pick.get('match', 0):.2f} | {pick.get('ransac', 0):.2f} | {pick.get('lgr', 0):.2f} | "
                          f"{gib(r['peak_rss']):.2f} |")
+    which = precision_paragraph(encode, registration, labels)
+    if which:
+        lines += ["", which]
     if profile:
         lines += ["", profile_paragraph(profile)]
     lines += ["", "#### Targets (issue 4)", ""]
-    lines += targets(encode, registration)
+    lines += targets(encode, registration, labels)
     return "\n".join(lines)
 
 
-def targets(encode: list[dict], registration: list[dict]) -> list[str]:
+def targets(encode: list[dict], registration: list[dict], labels: dict[str, str]) -> list[str]:
     out = []
     kitti = [r for r in encode if r["scan"] == "kitti" and r["device"] == "cpu" and "error" not in r]
 
@@ -480,7 +612,8 @@ def targets(encode: list[dict], registration: list[dict]) -> list[str]:
         for r in rows:
             value = key(r)
             mark = "met" if value < limit else "**missed**"
-            parts.append(f"{r['precision']} / {r['threads']} thread(s): {value:.2f} {mark}")
+            parts.append(f"{r['precision']} / {r['threads']} thread(s) / machine {machine_of(r, labels)}: "
+                         f"{value:.2f} {mark}")
         return f"- {what}: " + "; ".join(parts)
 
     out.append(verdict(kitti, lambda r: statistics.median(r["wall_s"]), TARGET_ENCODE_S,
@@ -503,6 +636,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-gpu", action="store_true", help="skip the CUDA runs even if a GPU is present")
     parser.add_argument("--no-registration", action="store_true")
+    parser.add_argument("--no-encode", action="store_true", help="only the registration rows")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "benchmarks.md")
     parser.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md alone")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per configuration")
@@ -511,7 +645,8 @@ def main(argv: list[str] | None = None) -> int:
                              "(the CPU is shared; the load at the start of each run is reported)")
     parser.add_argument("--patience", type=float, default=900.0, help="longest wait for --max-load [s]")
     parser.add_argument("--results", type=Path, default=REPO / "bench" / "results" / "backbone.json",
-                        help="raw results; each run replaces the rows of the configurations it measured")
+                        help="raw results; each run replaces the rows of the configurations it measured "
+                             "on the same machine")
     parser.add_argument("--from-json", action="store_true", help="only re-report the results file")
     parser.add_argument("--profile", action="store_true",
                         help="only profile one float32 and one bfloat16 forward on the KITTI scan (1 thread) and "
@@ -559,7 +694,7 @@ def main(argv: list[str] | None = None) -> int:
         devices, scans = [], []
     for device, t in devices:
         for precision in precisions:
-            for scan in scans:
+            for scan in ([] if args.no_encode else scans):
                 spec = {"scan": scan, "path": str(args.data / SCANS[scan][0]), "device": device,
                         "precision": precision, "threads": t, "repeats": args.repeats}
                 measure("encode", spec, f"{scan} {device} {precision} {t} thread(s)",
@@ -585,7 +720,6 @@ def main(argv: list[str] | None = None) -> int:
     meta = {
         "command": "`; `".join(dict.fromkeys(r.get("command", "?") for r in records)),
         "date": ", ".join(sorted({r.get("date", "?")[:10] for r in records})),
-        "machine": describe_machine(records),
         "parameters": parameters,
         "repeats": distinct(r["repeats"] for r in measured if "scan" in r) or "?",
         "registration_repeats": distinct(r["repeats"] for r in measured if "scan" not in r) or "?",

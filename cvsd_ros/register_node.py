@@ -15,7 +15,7 @@ Publications
                                                geometry (see relocalizer.pose_covariance)
     ~/confidence            std_msgs/Float32   confidence of every registration (also rejected)
     /diagnostics            diagnostic_msgs/DiagnosticArray  state, latency, inliers, confidence,
-                                               map size, counters
+                                               map size, counters; cvsd: precision and why
 Service
     ~/relocalize            std_srvs/Trigger   forget the position hint and search the whole map;
                                                in mode on_demand, register the next query
@@ -378,8 +378,10 @@ class RegisterNode(Node):
         if start_worker:
             self.relocalizer.start()
         config = self.registrator.config
+        notes = getattr(self.registrator, "diagnostics", {})
+        precision = f" ({notes['precision']}: {notes['precision_reason']})" if "precision" in notes else ""
         self.get_logger().info(
-            f"backend {config.backend} on {self.registrator.device}, map frame '{self.map_frame}', "
+            f"backend {config.backend} on {self.registrator.device}{precision}, map frame '{self.map_frame}', "
             f"mode {self.relocalizer.mode}, min_confidence {self.min_confidence}; "
             f"query '{self.query_sub.topic_name}', map '{self.map_sub.topic_name}'"
             + (f" + file {map_path}" if map_path else "")
@@ -629,6 +631,8 @@ class RegisterNode(Node):
             "bad_messages": stats.bad_messages,
             "map_errors": stats.map_errors,
             "last_error": stats.last_error,
+            # cvsd backend: precision, precision_requested, precision_reason (cvsd_model.precision)
+            **getattr(self.registrator, "diagnostics", {}),
         })
         return status
 
