@@ -215,6 +215,10 @@ def test_cli_runs_a_user_list_and_writes_tables(shared_data, real_list, tmp_path
     assert table[0]["all"]["pairs"] == 1
     assert main(argv) == 0  # resumed: nothing to redo, the same table
     assert len((tmp_path / "gicp-fpfh.jsonl").read_text().splitlines()) == 2
+    assert main(["report", str(tmp_path / "gicp-fpfh.jsonl"), "--out", str(tmp_path / "r"),
+                 "--overlays", "1", "--root", str(shared_data), "--pairs", str(path)]) == 0
+    overlay = tmp_path / "r" / "overlays" / "fpfh-00000.png"
+    assert overlay.stat().st_size > 10_000
     assert main(["--benchmark", str(path), "--method", "cvsd", "--root", str(shared_data),
                  "--out", str(tmp_path)]) == 2
     assert "checkpoint" in capsys.readouterr().err
