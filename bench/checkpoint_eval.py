@@ -9,9 +9,9 @@ trained from scratch on this CPU without Stage-1 distillation (the paper's contr
 
 Pairs: the real pairs of ../shared/data/reference_pairs.json whose scans the checkpoints never
 saw (config/train/stage2_cpu.yaml trains on the KITTI 00 and Ouster pairs): AV2 (2 x VLP-32C),
-small_gicp, Hesai QT -> P64, two Livox MID-100 pairs. Each pair is registered under
-`--offsets` seeded random offsets of the query (yaw uniform over the full circle, up to 10 m),
-so the heading recipe matters. Success at the paper's thresholds (cvsd_model.eval.metrics);
+small_gicp, Hesai QT -> P64, two Livox MID-100 pairs. Each pair is registered as captured and
+under `--offsets` seeded random offsets of the query (yaw uniform over the full circle, up to
+10 m, as a relocalizer meets them), reported apart, so the heading recipe shows. Success at the paper's thresholds (cvsd_model.eval.metrics);
 the references of Hesai and Livox are approximate, so read their strict column with care.
 Also timed: describe of the 124k-point KITTI scan 00/000000 by each checkpoint.
 
@@ -79,8 +79,9 @@ def main(argv=None) -> int:
             pair = pairs[name]
             source, target = read_points(pair.src), read_points(pair.tgt)
             rng = np.random.default_rng([args.seed, HELD_OUT.index(name)])
-            for k in range(args.offsets):
-                offset = random_yaw_offset(rng)
+            for k in range(-1, args.offsets):
+                # k = -1: the pair as captured (no offset); k >= 0: a random heading and shift.
+                offset = np.eye(4) if k < 0 else random_yaw_offset(rng)
                 moved = source.copy()
                 moved[:, :3] = source[:, :3] @ offset[:3, :3].T + offset[:3, 3]
                 T_gt = pair.T_tgt_src @ np.linalg.inv(offset)
@@ -92,7 +93,8 @@ def main(argv=None) -> int:
                     except ValueError:
                         T, confidence = None, 0.0
                     rte, rre = registration_errors(T, T_gt)
-                    rows.append({"pair": name, "offset": k, "method": method, "rte": rte, "rre": rre,
+                    rows.append({"pair": name, "offset": k, "kind": "as captured" if k < 0 else "random heading",
+                                 "method": method, "rte": rte, "rre": rre,
                                  "confidence": confidence, "seconds": time.perf_counter() - tic})
                     print(f"{name} o{k} {method}: {rte:.2f} m {rre:.2f} deg conf {confidence:.2f}", flush=True)
         scan = read_points(DATA / "kitti_odometry_00" / "velodyne" / "000000.bin")
@@ -121,22 +123,27 @@ def main(argv=None) -> int:
 
 
 def render(document: dict, success_rates) -> str:
-    rows = document["rows"]
-    methods = list(dict.fromkeys(r["method"] for r in rows))
+    all_rows = document["rows"]
+    methods = list(dict.fromkeys(r["method"] for r in all_rows))
     lines = [f"Command: `{document['command']}` ({document['offsets']} offsets per pair, seed {document['seed']}; "
              f"CPU {document['cpu']}, flags {', '.join(document['flags']) or 'none'} of avx512f / avx512_bf16 / "
              "amx_bf16).", "",
-             "| method | pairs | SR 0.5 m / 1 deg | SR 1 m / 2 deg | SR 2 m / 5 deg | median RTE [m] | median RRE [deg] "
-             "| describe KITTI 124k [s] |", "|---|---|---|---|---|---|---|---|"]
-    for method in methods:
-        mine = [r for r in rows if r["method"] == method]
+             "| cases | method | pairs | SR 0.5 m / 1 deg | SR 1 m / 2 deg | SR 2 m / 5 deg | median RTE [m] "
+             "| median RRE [deg] | wrong at confidence >= 0.9 | describe KITTI 124k [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for kind, method in ((k, m) for k in ("as captured", "random heading") for m in methods):
+        mine = [r for r in all_rows if r["method"] == method and r.get("kind", "random heading") == kind]
+        if not mine:
+            continue
         errors = [(r["rte"], r["rre"]) for r in mine]
         rates = success_rates([e[0] for e in errors], [e[1] for e in errors])
         finite = lambda v: statistics.median(v) if v else math.inf  # noqa: E731
-        lines.append(f"| {method} | {len(mine)} | " + " | ".join(f"{100 * x:.1f} %" for x in rates) +
-                     f" | {finite([e[0] for e in errors]):.2f} | {finite([e[1] for e in errors]):.2f} | "
+        wrong = sum(1 for r in mine if r["confidence"] >= 0.9 and not (r["rte"] < 2 and r["rre"] < 5))
+        lines.append(f"| {kind} | {method} | {len(mine)} | " + " | ".join(f"{100 * x:.1f} %" for x in rates) +
+                     f" | {finite([e[0] for e in errors]):.2f} | {finite([e[1] for e in errors]):.2f} | {wrong} | "
                      f"{document['describe_s'][method]:.2f} |")
-    lines += ["", "Per pair (successes at 2 m / 5 deg out of the offsets):", "",
+    rows = all_rows
+    lines += ["", "Per pair (successes at 2 m / 5 deg over all cases of the pair; wrong = beyond 2 m / 5 deg):", "",
               "| pair | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for pair in dict.fromkeys(r["pair"] for r in rows):
         cells = []
