@@ -63,4 +63,4 @@ cvsd:
   # (<= 1 kept, <= 255 divided by 255, <= 65535 by 65535) | scale: divide by intensity_scale | zero
   intensity_rule: checkpoint
   intensity_scale: 255.0
-  precision: auto         # auto (bfloat16 where the device runs it fast, else float32) | float32 | bfloat16
+  precision: auto         # auto (bfloat16 only where the hardware has it natively: CUDA cc >= 8.0, CPU avx512_bf16/amx_bf16; else float32) | float32 | bfloat16

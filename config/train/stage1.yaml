@@ -7,7 +7,7 @@ seed: 0
 steps: 100000                    # paper: 100k
 batch_size: 1                    # frames per micro-batch per process (paper silent)
 grad_accumulation: 1             # micro-batches per optimizer step
-precision: auto                  # autocast dtype: auto (bf16 where the device is fast at it) | float32 | bfloat16
+precision: auto                  # autocast dtype: auto (bf16 only where the hardware has it natively, cvsd_model.precision) | float32 | bfloat16
 device: auto                     # auto (cuda if available) | cpu | cuda[:N]
 log_every: 10                    # steps between CSV / TensorBoard rows
 checkpoint_every: 5000           # steps between checkpoints (and at the end)

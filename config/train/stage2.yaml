@@ -8,7 +8,7 @@ seed: 0
 steps: 20000                     # paper: 20k
 batch_size: 1                    # pairs per micro-batch per process (paper silent)
 grad_accumulation: 1
-precision: auto
+precision: auto                  # as in stage1.yaml
 device: auto
 log_every: 10
 checkpoint_every: 2000
