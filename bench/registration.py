@@ -13,12 +13,23 @@ of yaw and 10 m of horizontal translation applied to the source) in three varian
 Methods, run one after another on the same clouds of each case (the order rotates per case, so
 that all see the same machine load):
 
-* ``ours``    ``cvsd_model.registration.Registrator()`` with the default config (the paper's
-              inference recipe; classical FPFH backend);
-* ``open3d``  Open3D's own pipeline: voxel downsampling + normals + FPFH +
-              ``registration_ransac_based_on_feature_matching`` (mutual filter, edge-length 0.9 and
-              distance checkers, RANSACConvergenceCriteria(100000, 0.999)), timed end to end;
-* ``kiss``    KISS-Matcher (``kiss-matcher==1.0.2``) with its default config at the same voxel.
+* ``ours``    the library's ``fpfh`` method: FPFH descriptors through this project's pose
+              pipeline (Registrator, default config = the paper's inference recipe); NOT
+              CVSD-Reg, which needs the learned student (``--set backend=cvsd --set
+              cvsd.checkpoint=DIR`` runs the library's ``cvsd`` method instead);
+* ``open3d``  the library's ``open3d`` method: Open3D's own pipeline, voxel downsampling +
+              normals + FPFH + ``registration_ransac_based_on_feature_matching`` (mutual
+              filter, edge-length 0.9 and distance checkers, RANSACConvergenceCriteria(100000,
+              0.999)), timed end to end;
+* ``kiss``    the library's ``kiss-matcher`` method: KISS-Matcher (``kiss-matcher==1.0.2``)
+              with its default config at the same voxel.
+
+All methods are cvsd_model.eval.methods classes (the harness of ``cvsd-eval``); this bench
+only builds its cases (offsets, variants) and its report around them.
+
+Held out: every run of this bench uses the same 16 scan pairs, including the ones that chose
+``config/fpfh_recipe.yaml``; ``--first-offset`` gives fresh offsets of those pairs, not a
+held-out set.
 
 References: KITTI pairs use the ICP-refined relative poses of
 ``kitti_odometry_00/pairs_velodyne_frame.txt`` (the official poses disagree with the scans by
@@ -61,8 +72,10 @@ from cvsd_model.eval.report import write_markdown_section  # noqa: E402
 
 METHODS = ("ours", "ours_alt", "open3d", "kiss")   # every key a report knows; a run picks some
 METHOD_LABELS = {
-    "ours": "CVSD-Reg (this project, fpfh backend)",
-    "ours_alt": "CVSD-Reg with --alt-set overrides (not the default)",  # renamed by --alt-config
+    # FPFH descriptors through this project's pose pipeline are not CVSD-Reg (no learned
+    # descriptor); "ours" is relabelled CVSD-Reg only when --set backend=cvsd runs the student.
+    "ours": "FPFH + CVSD-Reg pose pipeline (paper recipe)",
+    "ours_alt": "FPFH + CVSD-Reg pose pipeline with --alt-set overrides",  # renamed by --alt-config
     "open3d": "Open3D FPFH + RANSAC",
     "kiss": "KISS-Matcher 1.0.2",
 }
@@ -232,19 +245,35 @@ class Clouds:
 # ---------------------------------------------------------------------------------------------
 # methods
 # ---------------------------------------------------------------------------------------------
-class Ours:
-    key = "ours"
+class LibraryMethod:
+    """A method of the library's harness (cvsd_model.eval.methods) behind the bench's row
+    interface: ``method(source, target) -> dict`` with T, score, inliers, validity, extras."""
 
-    def __init__(self, overrides=None, key="ours"):
-        from cvsd_model.registration import Registrator
+    def __init__(self, key: str, method):
         self.key = key
-        self.reg = Registrator(**(overrides or {}))
+        self.method = method
 
     def __call__(self, source, target) -> dict:
-        result = self.reg.register(source, target)
-        return {"T": result.transform, "score": result.confidence, "num_inliers": result.num_inliers,
-                "num_correspondences": result.num_correspondences, "valid": True,
-                "extra": {k: round(v, 4) for k, v in result.timings.items()}}
+        out = self.method.register(source, target)
+        extra = {k: round(v, 4) for k, v in out.timings.items()}
+        extra.update({k: round(v, 4) if isinstance(v, float) else v for k, v in out.info.items()})
+        return {"T": out.transform, "score": out.confidence,
+                "num_inliers": "" if out.num_inliers is None else out.num_inliers,
+                "num_correspondences": "" if out.num_correspondences is None
+                else out.num_correspondences,
+                "valid": out.valid, "extra": extra}
+
+
+class Ours(LibraryMethod):
+    """This project's pose pipeline (the library's ``fpfh`` method, or ``cvsd`` when the
+    overrides select that backend), plus the bench's failure attribution."""
+
+    def __init__(self, overrides=None, key="ours"):
+        from cvsd_model.eval.methods import make_method
+        overrides = dict(overrides or {})
+        name = "cvsd" if overrides.get("backend") == "cvsd" else "fpfh"
+        super().__init__(key, make_method(name, overrides=overrides))
+        self.reg = self.method.registrator
 
     def diagnose(self, source, target, T_gt, T_est) -> dict:
         """Post-hoc (untimed) stage attribution of a failure: how many of the top-K
@@ -267,72 +296,15 @@ class Ours:
         return out
 
 
-class Open3DRansac:
-    key = "open3d"
-
-    def __init__(self, config):
-        import open3d as o3d
-        self.o3d = o3d
-        fp = config.fpfh
-        self.voxel = fp.voxel_size
-        self.normal = o3d.geometry.KDTreeSearchParamHybrid(radius=fp.normal_radius, max_nn=fp.normal_max_nn)
-        self.feature = o3d.geometry.KDTreeSearchParamHybrid(radius=fp.feature_radius, max_nn=fp.feature_max_nn)
-        self.distance = 1.5 * self.voxel   # Open3D's global-registration recipe
-        o3d.utility.random.seed(0)
-
-    def _prepare(self, points):
-        o3d = self.o3d
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[:, :3].astype(np.float64)))
-        down = pcd.voxel_down_sample(self.voxel)
-        down.estimate_normals(self.normal)
-        return down, o3d.pipelines.registration.compute_fpfh_feature(down, self.feature)
-
-    def __call__(self, source, target) -> dict:
-        reg = self.o3d.pipelines.registration
-        src, src_f = self._prepare(source)
-        tgt, tgt_f = self._prepare(target)
-        result = reg.registration_ransac_based_on_feature_matching(
-            src, tgt, src_f, tgt_f, True, self.distance,
-            reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-             reg.CorrespondenceCheckerBasedOnDistance(self.distance)],
-            reg.RANSACConvergenceCriteria(100000, 0.999))
-        return {"T": np.asarray(result.transformation), "score": float(result.fitness),
-                "num_inliers": len(result.correspondence_set), "num_correspondences": "",
-                "valid": len(result.correspondence_set) > 0, "extra": {"inlier_rmse": round(result.inlier_rmse, 4)}}
-
-
-class Kiss:
-    key = "kiss"
-
-    def __init__(self, config):
-        import kiss_matcher
-        self.km = kiss_matcher
-        self.voxel = config.fpfh.voxel_size
-
-    def __call__(self, source, target) -> dict:
-        matcher = self.km.KISSMatcher(self.km.KISSMatcherConfig(self.voxel))
-        solution = matcher.estimate(np.ascontiguousarray(source[:, :3], dtype=np.float32),
-                                    np.ascontiguousarray(target[:, :3], dtype=np.float32))
-        T = np.eye(4)
-        T[:3, :3] = np.asarray(solution.rotation, dtype=np.float64)
-        T[:3, 3] = np.asarray(solution.translation, dtype=np.float64).ravel()
-        return {"T": T, "score": int(matcher.get_num_final_inliers()),
-                "num_inliers": int(matcher.get_num_final_inliers()), "num_correspondences": "",
-                "valid": bool(solution.valid),
-                "extra": {"rotation_inliers": int(matcher.get_num_rotation_inliers()),
-                          "extraction_s": round(matcher.get_extraction_time(), 4),
-                          "matching_s": round(matcher.get_matching_time(), 4)}}
-
-
 def make_methods(names, overrides=None, alt_overrides=None) -> dict:
-    """The methods by key. `overrides` (dotted config keys) change this project's config only,
-    `alt_overrides` configure the second instance "ours_alt"; the peers always use the default
-    config's voxel size and FPFH radii."""
-    from cvsd_model.config import load_config
-    config = load_config()
+    """The methods by key, all from the library's harness (cvsd_model.eval.methods).
+    `overrides` (dotted config keys) change this project's config only, `alt_overrides`
+    configure the second instance "ours_alt"; the peers always use the default config's voxel
+    size and FPFH radii."""
+    from cvsd_model.eval.methods import make_method
     factories = {"ours": lambda: Ours(overrides), "ours_alt": lambda: Ours(alt_overrides, key="ours_alt"),
-                 "open3d": lambda: Open3DRansac(config), "kiss": lambda: Kiss(config)}
+                 "open3d": lambda: LibraryMethod("open3d", make_method("open3d")),
+                 "kiss": lambda: LibraryMethod("kiss", make_method("kiss-matcher"))}
     return {name: factories[name]() for name in names}
 
 
@@ -722,7 +694,11 @@ def cases_text(cases: list[Case], args) -> str:
             f"32, AV2 2x VLP-32C = 64 around an estimated origin (1.4, 0, 1.6) m of the ego frame, Hesai 64); "
             f"Livox MID-100 has no beams and has no sparse case. `dropout` drops {int(DROP_RATIO * 100)} % of "
             f"each cloud's points at random (seeded). KITTI references are the ICP-refined poses of "
-            f"`kitti_odometry_00/pairs_velodyne_frame.txt`, not the official ones (15-20 % off).")
+            f"`kitti_odometry_00/pairs_velodyne_frame.txt`, not the official ones (15-20 % off). "
+            f"Not a held-out set: every run of this bench uses these scan pairs, including the "
+            f"runs that chose `config/fpfh_recipe.yaml`"
+            + (f"; offsets {args.first_offset}+ are fresh offsets of the same pairs." if
+               args.first_offset else "."))
 
 
 def describe_run(args, command: str) -> dict:
@@ -781,7 +757,8 @@ def main(argv=None):
                              "config YAML, e.g. config/fpfh_recipe.yaml (--alt-set items win over it)")
     parser.add_argument("--first-offset", type=int, default=0,
                         help="index of the first seeded offset per pair (2 with --offsets-per-pair 4: "
-                             "offsets that the default run never uses, a held-out set)")
+                             "offsets that the default run never uses; the scan pairs are the same "
+                             "ones, so this is NOT a held-out set)")
     parser.add_argument("--section", default="registration",
                         help="key of the section of --out that this run rewrites")
     parser.add_argument("--resume", action="store_true", help="reuse the rows already in --csv")
@@ -801,7 +778,8 @@ def main(argv=None):
             parser.error(f"--alt-config: {exc}")
         partial = yaml.safe_load(args.alt_config.read_text()) or {}
         args.alt_overrides = {**flatten(partial), **args.alt_overrides}
-        args.alt_label = f"CVSD-Reg with `{os.path.relpath(args.alt_config.resolve(), REPO)}`"
+        args.alt_label = (f"FPFH + CVSD-Reg pose pipeline with "
+                          f"`{os.path.relpath(args.alt_config.resolve(), REPO)}`")
     if args.alt_overrides and "ours_alt" not in args.methods:
         args.methods.append("ours_alt")
     for v in args.variants:
@@ -829,8 +807,15 @@ def main(argv=None):
                 setattr(args, key, run_meta[key])
     else:
         run_meta = describe_run(args, this_command)
+    if args.alt_label and args.alt_label.startswith("CVSD-Reg with ") and \
+            (args.alt_overrides or {}).get("backend") != "cvsd":
+        # runs recorded before the rename: FPFH through the pose pipeline is not CVSD-Reg
+        args.alt_label = "FPFH + CVSD-Reg pose pipeline with " + args.alt_label[len("CVSD-Reg with "):]
     if args.alt_label:
         METHOD_LABELS["ours_alt"] = args.alt_label
+    if (args.overrides or {}).get("backend") == "cvsd":
+        checkpoint = Path(str((args.overrides or {}).get("cvsd.checkpoint", "?"))).name
+        METHOD_LABELS["ours"] = f"CVSD-Reg (checkpoint {checkpoint})"
     cases = build_cases(args.data, args.offsets_per_pair, args.variants, args.seed, args.quick,
                         not args.no_negatives, args.first_offset)
     if args.from_csv:
