@@ -126,6 +126,15 @@ def test_resume_refuses_a_state_of_another_model(frames, tmp_path):
     wider = tiny_config(steps=2, **{"data.max_points": 500, "network.descriptor_dim": 16})
     with pytest.raises(TrainingStateError, match="does not fit"):
         Trainer(wider, Stage1Task(wider, frames=train[:1]), tmp_path / "run", resume=True, progress=False).fit()
+    # Another batch size would change every micro-batch seed: refused.
+    other = tiny_config(steps=2, batch_size=2, **{"data.max_points": 500})
+    with pytest.raises(TrainingStateError, match="same settings"):
+        Trainer(other, Stage1Task(other, frames=train[:1]), tmp_path / "run", resume=True, progress=False).fit()
+    # A fresh start in a directory that holds a run is refused unless asked for.
+    with pytest.raises(TrainingStateError, match="already holds a run"):
+        Trainer(config, Stage1Task(config, frames=train[:1]), tmp_path / "run", progress=False).fit()
+    assert len(Trainer(config, Stage1Task(config, frames=train[:1]), tmp_path / "run", progress=False,
+                       overwrite=True).fit()) == 1
 
 
 _DDP_WORKER = r"""

@@ -210,6 +210,10 @@ def test_relocalization_recipe_rotates_the_query_and_keeps_the_ground_truth_cons
                           **{"augment.dropout_p": 0.0, "data.max_points": 0})
     assert config.variant == "relocalization" and config.augment.query_yaw_deg == 180.0
     assert small_config().augment.query_yaw_deg == 0.0  # the paper's recipe stays the default
+    from cvsd_model.config import ConfigError
+
+    with pytest.raises(ConfigError, match="variant relocalization needs"):
+        small_config(variant="relocalization")  # a label that does not match the recipe
     rng = np.random.default_rng(0)
     source = rng.normal(size=(800, 4)).astype(np.float32) * 10
     T = np.eye(4)

@@ -29,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--output", help="run directory (default: output_dir of the config)")
     parser.add_argument("--init", metavar="CKPT", help="stage2: start from this Stage-1 checkpoint (sets init)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the run directory from its state/")
+    parser.add_argument("--overwrite", action="store_true", help="start again in a run directory that holds a run")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -63,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
             from cvsd_model.train.stage2 import Stage2Task
 
             task = Stage2Task(config)
-        trainer = Trainer(config, task, run_dir, resume=args.resume, progress=not args.no_progress)
+        trainer = Trainer(config, task, run_dir, resume=args.resume, progress=not args.no_progress,
+                          overwrite=args.overwrite)
         history = trainer.fit()
     except (ConfigError, TrainingStateError, TeacherError, CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"cvsd-train: error: {exc}", file=sys.stderr)

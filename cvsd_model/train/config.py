@@ -188,6 +188,9 @@ class Stage2Config(TrainConfig):
         super().validate()
         a = self.augment
         checks = [
+            (self.variant in ("paper", "relocalization"), f"variant must be paper or relocalization, got {self.variant!r}"),
+            ((self.variant == "relocalization") == (a.query_yaw_deg > 0),
+             "variant relocalization needs augment.query_yaw_deg > 0 and paper needs 0 (the label names the recipe)"),
             (self.trunk_lr_scale >= 0, "trunk_lr_scale must be >= 0"),
             (self.matching.num_superpoints >= 3 and self.matching.top_k >= 3,
              "matching.num_superpoints and top_k must be >= 3"),

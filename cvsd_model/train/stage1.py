@@ -19,6 +19,7 @@ the student network (loads into `--backend cvsd`); W_proj is written beside it a
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -111,7 +112,12 @@ class Stage1Task:
             data_labels = [_data_label(s) for s in config.data.sources]
         self.frames = frames
         self.data_labels = list(data_labels or [])
-        default_device = "cuda" if torch.cuda.is_available() else "cpu"
+        # teacher.device auto: the training device (this rank's GPU under torchrun).
+        default_device = config.device
+        if default_device == "auto":
+            default_device = "cuda" if torch.cuda.is_available() else "cpu"
+        if default_device == "cuda":
+            default_device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
         self.teacher = teacher or DinoV2Teacher(config.teacher.build(default_device))
         self.budget = PointBudget(config.data.max_points, config.data.max_range)
         self.loss_config = config.loss.build()

@@ -131,7 +131,9 @@ class Stage2Model(nn.Module):
 
     def pair_descriptors(self, out, rows: torch.Tensor, count: int):
         with torch.autocast(out.descriptors.device.type, enabled=False):
-            return superpoint_descriptors(self.network, out.descriptors.index_select(0, rows).float(),
+            # Renormalised in float32 as the cvsd backend does after a bfloat16 forward.
+            descriptors = torch.nn.functional.normalize(out.descriptors.index_select(0, rows).float(), dim=1)
+            return superpoint_descriptors(self.network, descriptors,
                                           out.voxels.centroid.index_select(0, rows).float(),
                                           self.num_superpoints, count)
 
@@ -269,16 +271,17 @@ def correspondence_inlier_ratio(network: CvsdNetwork, sample: PairSample, num_su
     the same describe and match as the cvsd backend, for one pair (network in eval mode)."""
     was_training = network.training
     network.eval()
+    device = next(network.parameters()).device
     try:
         described = []
         for cloud in (sample.source, sample.target):
-            out = network(torch.from_numpy(np.ascontiguousarray(cloud[:, :4], dtype=np.float32)))
+            out = network(torch.from_numpy(np.ascontiguousarray(cloud[:, :4], dtype=np.float32)).to(device))
             described.append(superpoint_descriptors(network, out.descriptors.float(), out.voxels.centroid,
                                                     num_superpoints, len(cloud)))
         source, target = described
         corr = match_descriptors(source, target, top_k, True,
                                  lambda s, t, i, j: confidence_weights(network.confidence_head, s, t, i, j))
-        T = torch.from_numpy(np.asarray(sample.T_target_source)).float()
+        T = torch.from_numpy(np.asarray(sample.T_target_source)).float().to(device)
         moved = source.points[corr.source_index] @ T[:3, :3].T + T[:3, 3]
         residual = torch.linalg.norm(moved - target.points[corr.target_index], dim=1)
         return float((residual <= radius).float().mean())

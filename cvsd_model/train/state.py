@@ -8,7 +8,9 @@ A state directory (written atomically: into a temporary sibling, then renamed) h
                             "<param index>/<name>" (AdamW: step, exp_avg, exp_avg_sq)
     rng.safetensors         torch's CPU (and CUDA) generator states
     state.json              step, optimizer param_groups and non-tensor state, the
-                            scheduler's state_dict, numpy / python RNG states, the config
+                            scheduler's state_dict, numpy / python RNG states, and the run's
+                            shape (stage, seed, batch size, accumulation, world size), which a
+                            resume must match
 
 `torch.load` is never used: loading cannot run code, and every tensor is checked against the
 module / optimizer it is loaded into (name, shape) with one error naming what differs.
@@ -119,6 +121,9 @@ def load_training_state(directory: str | Path, *, model: torch.nn.Module, optimi
                         scheduler: Any, data_rng: np.random.Generator) -> LoadedState:
     """Restore a state written by `save_training_state` into this run's objects (in place)."""
     directory = Path(directory)
+    old = directory.with_name(directory.name + ".old")
+    if not directory.exists() and old.is_dir():
+        directory = old  # a save was interrupted between its two renames: the previous state is whole
     files = {name: directory / name for name in
              ("state.json", "model.safetensors", "optimizer.safetensors", "rng.safetensors")}
     missing = [name for name, path in files.items() if not path.is_file()]

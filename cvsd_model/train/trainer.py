@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 from cvsd_model.precision import resolve_precision
 from cvsd_model.train.config import TrainConfig
-from cvsd_model.train.state import load_training_state, save_training_state
+from cvsd_model.train.state import TrainingStateError, load_training_state, save_training_state
 
 STATE_DIR = "state"
 CHECKPOINT_DIR = "checkpoints"
@@ -111,6 +111,8 @@ def resolve_device(name: str, dist_info: Distributed) -> torch.device:
     device = torch.device(name)
     if device.type == "cuda" and device.index is None:
         device = torch.device("cuda", dist_info.local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # nccl collectives and new CUDA tensors go to this rank's GPU
     return device
 
 
@@ -154,11 +156,12 @@ class Trainer:
     """Runs `task` as `config` says, writing into `run_dir`."""
 
     def __init__(self, config: TrainConfig, task: StageTask, run_dir: str | Path, *, resume: bool = False,
-                 progress: bool = True):
+                 progress: bool = True, overwrite: bool = False):
         self.config = config
         self.task = task
         self.run_dir = Path(run_dir)
         self.resume = resume
+        self.overwrite = overwrite
         self.progress = progress
         self.dist = setup_distributed("cuda" if config.device.startswith("cuda") or (
             config.device == "auto" and torch.cuda.is_available()) else "cpu")
@@ -208,8 +211,18 @@ class Trainer:
         start = 0
         state_dir = self.run_dir / STATE_DIR
         if self.resume:
-            start = load_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler,
-                                        data_rng=data_rng).step
+            loaded = load_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler,
+                                         data_rng=data_rng)
+            start = loaded.step
+            saved = {k: loaded.extra.get(k) for k in self._run_shape()}
+            if saved != self._run_shape():
+                # The micro-batch seeds and sample order depend on these: resuming with others
+                # would silently change the run.
+                raise TrainingStateError(f"{state_dir}: saved by a run with {saved}, this run has "
+                                         f"{self._run_shape()}; resume with the same settings")
+        elif state_dir.exists() and not self.overwrite:
+            raise TrainingStateError(f"{self.run_dir} already holds a run (state/): pass --resume to continue "
+                                     "it, --overwrite to start it again, or another --output")
         if self.dist.is_main:
             self._record_run()
         module = model
@@ -248,12 +261,13 @@ class Trainer:
                         sums[key] = sums.get(key, 0.0) + float(value.detach()) / accumulation
                 if cfg.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                lr = optimizer.param_groups[0]["lr"]
+                lr = optimizer.param_groups[-1]["lr"]
+                group_lrs = {f"lr_{g['name']}": g["lr"] for g in optimizer.param_groups if "name" in g}
                 optimizer.step()
                 scheduler.step()
                 done = step + 1
                 row = self._reduce(sums)
-                row.update(step=done, lr=lr, seconds=time.perf_counter() - tic)
+                row.update(step=done, lr=lr, seconds=time.perf_counter() - tic, **group_lrs)
                 self.history.append(row)
                 if writer and (done % cfg.log_every == 0 or done == cfg.steps):
                     writer.write(row)
@@ -267,19 +281,25 @@ class Trainer:
                 writer.close()
         return self.history
 
+    def _run_shape(self) -> dict:
+        cfg = self.config
+        return {"stage": self.task.name, "seed": cfg.seed, "batch_size": cfg.batch_size,
+                "grad_accumulation": cfg.grad_accumulation, "world_size": self.dist.world_size}
+
     def _reduce(self, sums: dict[str, float]) -> dict[str, float]:
         """Means over ranks of the step's loss terms (every rank gets them)."""
         if not self.dist.enabled:
             return dict(sums)
         keys = sorted(sums)
-        values = torch.tensor([sums[k] for k in keys], dtype=torch.float64)
+        # On the training device: an nccl group reduces CUDA tensors only.
+        values = torch.tensor([sums[k] for k in keys], dtype=torch.float64, device=self.device)
         dist.all_reduce(values)
-        return {k: float(v) / self.dist.world_size for k, v in zip(keys, values)}
+        return {k: float(v) / self.dist.world_size for k, v in zip(keys, values.cpu())}
 
     def _checkpoint(self, model, optimizer, scheduler, data_rng, step: int) -> None:
         if self.dist.is_main:
             save_training_state(self.run_dir / STATE_DIR, step=step, model=model, optimizer=optimizer,
-                                scheduler=scheduler, data_rng=data_rng, extra={"stage": self.task.name})
+                                scheduler=scheduler, data_rng=data_rng, extra=self._run_shape())
             self.task.export(model, self.run_dir / CHECKPOINT_DIR / f"step_{step:07d}", step)
         if self.dist.enabled:
             dist.barrier()
@@ -313,7 +333,8 @@ class _MetricsWriter:
 
     def write(self, row: dict[str, float]) -> None:
         if self.fields is None:
-            self.fields = ["step", "lr", "seconds"] + sorted(k for k in row if k not in ("step", "lr", "seconds"))
+            first = ["step", "lr"] + sorted(k for k in row if k.startswith("lr_")) + ["seconds"]
+            self.fields = first + sorted(k for k in row if k not in first)
             self._rewrite()
         with open(self.path, "a", newline="") as handle:
             csv.DictWriter(handle, fieldnames=self.fields, extrasaction="ignore").writerow(
@@ -322,7 +343,8 @@ class _MetricsWriter:
             step = int(row["step"])
             for key, value in row.items():
                 if key not in ("step",):
-                    self.tensorboard.add_scalar(key if key in ("lr", "seconds") else f"loss/{key}", value, step)
+                    tag = key if key == "seconds" or key.startswith("lr") else f"loss/{key}"
+                    self.tensorboard.add_scalar(tag, value, step)
             self.tensorboard.flush()
 
     def close(self) -> None:
