@@ -149,7 +149,8 @@ def test_gradients_reach_confidence_head_through_the_kabsch_weights_and_the_trun
 def test_short_run_on_real_pairs_raises_the_inlier_ratio_on_held_out_pairs(kitti_pairs, tmp_path):
     train = [kitti_pairs[k] for k in ((0, 1), (1, 2), (2, 3), (0, 2), (0, 3))]
     held_out = [kitti_pairs[k] for k in ((4, 5), (3, 4))]
-    config = small_config(steps=40, checkpoint_every=40, **{"data.max_points": 12000, "augment.query_yaw_deg": 20.0})
+    config = small_config(steps=40, checkpoint_every=40, variant="custom",
+                          **{"data.max_points": 12000, "augment.query_yaw_deg": 20.0})
     task = Stage2Task(config, pairs=train, data_labels=["kitti00 frames 0-3"])
     torch.manual_seed(config.seed)
     initial = task.build_model().network
@@ -214,6 +215,8 @@ def test_relocalization_recipe_rotates_the_query_and_keeps_the_ground_truth_cons
 
     with pytest.raises(ConfigError, match="variant relocalization needs"):
         small_config(variant="relocalization")  # a label that does not match the recipe
+    with pytest.raises(ConfigError, match="call it custom"):
+        small_config(**{"augment.query_yaw_deg": 20.0})
     rng = np.random.default_rng(0)
     source = rng.normal(size=(800, 4)).astype(np.float32) * 10
     T = np.eye(4)

@@ -2,7 +2,7 @@
 # (Appendix A, Table A1) unless its comment says the paper is silent.
 # `cvsd-train stage2 --config config/train/stage2.yaml [--init STAGE1_CKPT] [--set key=value ...]`
 stage: stage2
-variant: paper                   # recipe label: paper | relocalization (config/train/stage2_relocalization.yaml)
+variant: paper                   # recipe label: paper | relocalization (stage2_relocalization.yaml) | custom
 output_dir: runs/stage2
 seed: 0
 steps: 20000                     # paper: 20k

@@ -188,9 +188,11 @@ class Stage2Config(TrainConfig):
         super().validate()
         a = self.augment
         checks = [
-            (self.variant in ("paper", "relocalization"), f"variant must be paper or relocalization, got {self.variant!r}"),
-            ((self.variant == "relocalization") == (a.query_yaw_deg > 0),
-             "variant relocalization needs augment.query_yaw_deg > 0 and paper needs 0 (the label names the recipe)"),
+            (self.variant in VARIANTS, f"variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}"),
+            (self.variant != "paper" or (a.query_yaw_deg == 0 and a.query_tilt_deg == 0),
+             "variant paper has no heading augmentation (query_yaw_deg and query_tilt_deg 0): call it custom"),
+            (self.variant != "relocalization" or a.query_yaw_deg > 0,
+             "variant relocalization needs augment.query_yaw_deg > 0"),
             (self.trunk_lr_scale >= 0, "trunk_lr_scale must be >= 0"),
             (self.matching.num_superpoints >= 3 and self.matching.top_k >= 3,
              "matching.num_superpoints and top_k must be >= 3"),
@@ -209,6 +211,9 @@ class Stage2Config(TrainConfig):
 
 
 CONFIG_CLASSES = {"stage1": Stage1Config, "stage2": Stage2Config}
+#: Stage-2 recipe labels (recorded in the checkpoint): the paper's, the relocalization
+#: heading recipe, or anything else the user sets.
+VARIANTS = ("paper", "relocalization", "custom")
 
 
 def stage_config_path(stage: str) -> Path:
