@@ -31,6 +31,7 @@ import numpy as np
 
 from cvsd_model.eval.benchmark import THRESHOLD_NAMES, PairResult
 from cvsd_model.eval.metrics import auroc
+from cvsd_model.eval.tables import jsonable
 
 __all__ = [
     "split_results",
@@ -204,23 +205,11 @@ def failure_markdown(report: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.integer, np.bool_)):
-        return value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    return value
-
-
 def write_failure_report(report: Sequence[dict[str, Any]], out_dir: str | Path,
                          name: str) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     md, js = out / f"{name}.md", out / f"{name}.json"
     md.write_text(failure_markdown(report) + "\n")
-    js.write_text(json.dumps(_jsonable(list(report)), sort_keys=True, indent=1) + "\n")
+    js.write_text(json.dumps(jsonable(list(report)), sort_keys=True, indent=1) + "\n")
     return [md, js]

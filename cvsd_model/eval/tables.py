@@ -153,11 +153,14 @@ def timing_table(summaries: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """Plain JSON values: numpy scalars as Python ones, NaN as null, infinities as "inf"."""
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
+        return {k: jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
+    if isinstance(value, (np.integer, np.bool_, np.floating)):
+        value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
         return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
     return value
@@ -165,7 +168,7 @@ def _jsonable(value: Any) -> Any:
 
 def tables_json(summaries: Sequence[dict[str, Any]]) -> str:
     """The summaries as JSON (NaN -> null, inf -> "inf"), sorted keys."""
-    return json.dumps(_jsonable(list(summaries)), sort_keys=True, indent=1) + "\n"
+    return json.dumps(jsonable(list(summaries)), sort_keys=True, indent=1) + "\n"
 
 
 def write_tables(summaries: Sequence[dict[str, Any]], out_dir: str | Path, name: str,
