@@ -6,6 +6,7 @@ the same strict reader as the registration config: a typo fails instead of being
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -214,6 +215,12 @@ CONFIG_CLASSES = {"stage1": Stage1Config, "stage2": Stage2Config}
 #: Stage-2 recipe labels (recorded in the checkpoint): the paper's, the relocalization
 #: heading recipe, or anything else the user sets.
 VARIANTS = ("paper", "relocalization", "custom")
+
+
+def source_label(source: dict) -> str:
+    """How a configured data source is named in a checkpoint's `data`: name + its arguments."""
+    details = {k: v for k, v in source.items() if k != "name"}
+    return f"{source['name']}:{json.dumps(details, sort_keys=True)}"
 
 
 def stage_config_path(stage: str) -> Path:

@@ -18,7 +18,6 @@ the student network (loads into `--backend cvsd`); W_proj is written beside it a
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +35,7 @@ from cvsd_model.losses import Stage1LossConfig, stage1_losses
 from cvsd_model.network import CvsdNetwork, NetworkConfig
 from cvsd_model.teacher.dinov2 import DinoV2Teacher
 from cvsd_model.teacher.lifting import LiftedFeatures, ViewFeatures, lift_features
-from cvsd_model.train.config import Stage1Config
+from cvsd_model.train.config import Stage1Config, source_label
 
 PROJECTOR_FILE = "stage1_projector.safetensors"
 
@@ -91,11 +90,6 @@ class Stage1Model(nn.Module):
         return totals
 
 
-def _data_label(source: dict) -> str:
-    details = {k: v for k, v in source.items() if k != "name"}
-    return f"{source['name']}:{json.dumps(details, sort_keys=True)}"
-
-
 class Stage1Task:
     """The Stage-1 step for the shared Trainer (cvsd_model.train.trainer)."""
 
@@ -107,9 +101,12 @@ class Stage1Task:
         if frames is None:
             from cvsd_model.datasets import build_dataset
 
-            frames = _Concat([build_dataset(s["name"], **{k: v for k, v in s.items() if k != "name"})
-                              for s in config.data.sources])
-            data_labels = [_data_label(s) for s in config.data.sources]
+            from cvsd_model.datasets.pair_sources import ConcatPairs
+
+            # ConcatPairs is generic over indexable sources: frames behind one index space.
+            frames = ConcatPairs([build_dataset(s["name"], **{k: v for k, v in s.items() if k != "name"})
+                                  for s in config.data.sources], [s["name"] for s in config.data.sources])
+            data_labels = [source_label(s) for s in config.data.sources]
         self.frames = frames
         self.data_labels = list(data_labels or [])
         # teacher.device auto: the training device (this rank's GPU under torchrun).
@@ -195,20 +192,3 @@ def distillation_agreement(model: Stage1Model, task: Stage1Task, frame: LidarCam
     finally:
         model.train(was_training)
     return lifted.index, cos.cpu()
-
-
-class _Concat:
-    """Frames of several datasets, one index space."""
-
-    def __init__(self, datasets: list):
-        self.datasets = datasets
-        self.bounds = np.cumsum([0] + [len(d) for d in datasets])
-        if self.bounds[-1] == 0:
-            raise ValueError("the configured data sources hold no frame")
-
-    def __len__(self) -> int:
-        return int(self.bounds[-1])
-
-    def __getitem__(self, index: int) -> LidarCameraFrame:
-        which = int(np.searchsorted(self.bounds, index, side="right") - 1)
-        return self.datasets[which][index - int(self.bounds[which])]

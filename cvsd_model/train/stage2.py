@@ -40,8 +40,7 @@ from cvsd_model.geometry import rotation_about_axis, weighted_kabsch
 from cvsd_model.losses import Stage2LossConfig, correspondence_loss, pose_loss, rotation_angle, spatial_positives
 from cvsd_model.matching import match_descriptors
 from cvsd_model.network import CvsdNetwork
-from cvsd_model.train.config import Stage2Config
-from cvsd_model.train.stage1 import _data_label
+from cvsd_model.train.config import Stage2Config, source_label
 
 
 @dataclass
@@ -185,7 +184,7 @@ class Stage2Task:
         self.sampler = None
         if pairs is None:
             pairs, self.sampler = build_pair_source(config.data.sources, seed=config.seed)
-            data_labels = [_data_label(s) for s in config.data.sources]
+            data_labels = [source_label(s) for s in config.data.sources]
         self.pairs = pairs
         self.data_labels = list(data_labels or [])
         self.budget = PointBudget(config.data.max_points, config.data.max_range)

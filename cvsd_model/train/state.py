@@ -8,7 +8,7 @@ A state directory (written atomically: into a temporary sibling, then renamed) h
                             "<param index>/<name>" (AdamW: step, exp_avg, exp_avg_sq)
     rng.safetensors         torch's CPU (and CUDA) generator states
     state.json              step, optimizer param_groups and non-tensor state, the
-                            scheduler's state_dict, numpy / python RNG states, and the run's
+                            scheduler's state_dict, the python RNG state, and the run's
                             shape (stage, seed, batch size, accumulation, world size), which a
                             resume must match
 
@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
@@ -80,8 +79,7 @@ def _python_random_state() -> list:
 
 
 def save_training_state(directory: str | Path, *, step: int, model: torch.nn.Module,
-                        optimizer: torch.optim.Optimizer, scheduler: Any, data_rng: np.random.Generator,
-                        extra: dict[str, Any] | None = None) -> Path:
+                        optimizer: torch.optim.Optimizer, scheduler: Any, extra: dict[str, Any] | None = None) -> Path:
     """Write the state of a run after `step` optimizer steps; returns the directory."""
     final = Path(directory)
     tmp = final.with_name(final.name + ".tmp")
@@ -98,7 +96,6 @@ def save_training_state(directory: str | Path, *, step: int, model: torch.nn.Mod
         "step": int(step),
         "optimizer": optimizer_document,
         "scheduler": scheduler.state_dict(),
-        "numpy_rng": data_rng.bit_generator.state,
         "python_rng": _python_random_state(),
         "extra": extra or {},
     }
@@ -118,7 +115,7 @@ class LoadedState:
 
 
 def load_training_state(directory: str | Path, *, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-                        scheduler: Any, data_rng: np.random.Generator) -> LoadedState:
+                        scheduler: Any) -> LoadedState:
     """Restore a state written by `save_training_state` into this run's objects (in place)."""
     directory = Path(directory)
     old = directory.with_name(directory.name + ".old")
@@ -152,7 +149,6 @@ def load_training_state(directory: str | Path, *, model: torch.nn.Module, optimi
     model.load_state_dict(model_tensors, strict=True)
     _restore_optimizer(optimizer, optimizer_tensors, document["optimizer"])
     scheduler.load_state_dict(document["scheduler"])
-    data_rng.bit_generator.state = document["numpy_rng"]
     version, internal, gauss = document["python_rng"]
     random.setstate((version, tuple(internal), gauss))
     torch.random.set_rng_state(rng_tensors["torch_cpu"])

@@ -207,12 +207,10 @@ class Trainer:
         cfg, task = self.config, self.task
         model, optimizer, scheduler = self._build()
         self.model = model
-        data_rng = np.random.default_rng(cfg.seed)
         start = 0
         state_dir = self.run_dir / STATE_DIR
         if self.resume:
-            loaded = load_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler,
-                                         data_rng=data_rng)
+            loaded = load_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler)
             start = loaded.step
             saved = {k: loaded.extra.get(k) for k in self._run_shape()}
             if saved != self._run_shape():
@@ -274,7 +272,7 @@ class Trainer:
                 bar.update(1)
                 bar.set_postfix(loss=f"{row['total']:.4f}")
                 if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-                    self._checkpoint(model, optimizer, scheduler, data_rng, done)
+                    self._checkpoint(model, optimizer, scheduler, done)
         finally:
             bar.close()
             if writer:
@@ -296,10 +294,10 @@ class Trainer:
         dist.all_reduce(values)
         return {k: float(v) / self.dist.world_size for k, v in zip(keys, values.cpu())}
 
-    def _checkpoint(self, model, optimizer, scheduler, data_rng, step: int) -> None:
+    def _checkpoint(self, model, optimizer, scheduler, step: int) -> None:
         if self.dist.is_main:
             save_training_state(self.run_dir / STATE_DIR, step=step, model=model, optimizer=optimizer,
-                                scheduler=scheduler, data_rng=data_rng, extra=self._run_shape())
+                                scheduler=scheduler, extra=self._run_shape())
             self.task.export(model, self.run_dir / CHECKPOINT_DIR / f"step_{step:07d}", step)
         if self.dist.enabled:
             dist.barrier()
