@@ -48,6 +48,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--from-json", action="store_true")
+    parser.add_argument("--describe-only", action="store_true",
+                        help="only time describe of KITTI 00/000000 per method (print, no files)")
+    parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
 
     import torch
@@ -62,7 +65,7 @@ def main(argv=None) -> int:
     if args.from_json:
         document = json.loads(RESULTS.read_text())
     else:
-        torch.set_num_threads(2)
+        torch.set_num_threads(args.threads)
         methods = {"fpfh": Registrator(backend="fpfh")}
         info = {}
         for item in args.checkpoint:
@@ -73,6 +76,10 @@ def main(argv=None) -> int:
                 "cvsd.precision": "float32"})
             info[f"cvsd ({label})"] = {"path": path, "steps": ckpt.metadata["steps"], "notes": ckpt.metadata["notes"],
                                        "parameters": ckpt.num_parameters, "size_mib": ckpt.size_bytes / 2**20}
+        if args.describe_only:
+            for method, seconds in describe_times(methods, read_points).items():
+                print(f"{method}: describe KITTI 00/000000 {seconds:.3f} s ({args.threads} threads)")
+            return 0
         pairs = {p.name: p for p in load_reference_pairs(DATA)}
         rows = []
         for name in HELD_OUT:
@@ -97,16 +104,7 @@ def main(argv=None) -> int:
                                  "method": method, "rte": rte, "rre": rre,
                                  "confidence": confidence, "seconds": time.perf_counter() - tic})
                     print(f"{name} o{k} {method}: {rte:.2f} m {rre:.2f} deg conf {confidence:.2f}", flush=True)
-        scan = read_points(DATA / "kitti_odometry_00" / "velodyne" / "000000.bin")
-        describe = {}
-        for method, reg in methods.items():
-            reg.describe(scan)
-            times = []
-            for _ in range(3):
-                tic = time.perf_counter()
-                reg.describe(scan)
-                times.append(time.perf_counter() - tic)
-            describe[method] = statistics.median(times)
+        describe = describe_times(methods, read_points)
         facts = read_cpu_facts()
         document = {"rows": rows, "describe_s": describe, "checkpoints": info, "offsets": args.offsets,
                     "seed": args.seed, "cpu": facts.model,
@@ -120,6 +118,21 @@ def main(argv=None) -> int:
         write_markdown_section(REPO / "docs" / "benchmarks.md", "checkpoint-eval",
                                "Stage-2 CPU checkpoints (held-out real pairs)", body)
     return 0
+
+
+def describe_times(methods: dict, read_points) -> dict[str, float]:
+    """Median of 3 describes of KITTI 00/000000 (124,668 points) per method, after one warm-up."""
+    scan = read_points(DATA / "kitti_odometry_00" / "velodyne" / "000000.bin")
+    out = {}
+    for method, reg in methods.items():
+        reg.describe(scan)
+        times = []
+        for _ in range(3):
+            tic = time.perf_counter()
+            reg.describe(scan)
+            times.append(time.perf_counter() - tic)
+        out[method] = statistics.median(times)
+    return out
 
 
 def render(document: dict, success_rates) -> str:
