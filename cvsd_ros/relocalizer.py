@@ -54,6 +54,7 @@ __all__ = [
     "build_map",
     "map_fingerprint",
     "pose_covariance",
+    "CovarianceFloor",
 ]
 
 MODES = ("continuous", "on_demand")
@@ -277,7 +278,33 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def pose_covariance(source_points: np.ndarray, target_points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class CovarianceFloor:
+    """Standard deviations added (as variances) to every reported pose covariance.
+
+    The inlier model of `pose_covariance` sees only the residuals of the correspondences it was
+    given; it cannot see a map that is itself off by a few centimetres, superpoints that sit on
+    different physical points in the two clouds, or the correlation between nearby residuals.
+    Adding position_m^2 (x, y, z) and rotation_rad^2 (roll, pitch, yaw) keeps the reported
+    uncertainty from falling below what such errors make possible (checked against real errors
+    by bench/covariance.py, docs/benchmarks.md).
+    """
+
+    position_m: float = 0.0
+    rotation_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("position_m", "rotation_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"covariance floor {name} must be a finite value >= 0, got {value}")
+
+    def variances(self) -> np.ndarray:
+        return np.array([self.position_m**2] * 3 + [self.rotation_rad**2] * 3)
+
+
+def pose_covariance(source_points: np.ndarray, target_points: np.ndarray, transform: np.ndarray,
+                    floor: CovarianceFloor | None = None) -> np.ndarray:
     """6 x 6 covariance of the pose `transform` (T_map_query) from its inlier correspondences.
 
     Model (Gauss-Newton / Cramer-Rao under i.i.d. isotropic Gaussian residuals): inlier pair i
@@ -297,7 +324,8 @@ def pose_covariance(source_points: np.ndarray, target_points: np.ndarray, transf
     spread around the sensor (lever arm). Directions the inliers do not constrain (fewer than
     three inliers, or collinear ones) get MAX_VARIANCE instead of infinity. The residuals of
     nearby superpoint pairs are not truly independent, so treat the result as optimistic: it
-    ranks good and poor alignments, and is not a calibrated error bound.
+    ranks good and poor alignments, and is not a calibrated error bound on its own; `floor`
+    (see CovarianceFloor) adds the error sources it cannot see.
     Returns row-major (6, 6) float64, order x, y, z, rx, ry, rz [m^2, rad^2].
     """
     p = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
@@ -305,8 +333,9 @@ def pose_covariance(source_points: np.ndarray, target_points: np.ndarray, transf
     if p.shape != q.shape:
         raise ValueError(f"inlier source/target shapes differ: {p.shape} vs {q.shape}")
     count = p.shape[0]
+    floor_variances = floor.variances() if floor is not None else np.zeros(6)
     if count < 3:
-        return np.diag([MAX_VARIANCE] * 6)
+        return np.diag(np.minimum([MAX_VARIANCE] * 6 + floor_variances, MAX_VARIANCE))
     R, t = np.asarray(transform, dtype=np.float64)[:3, :3], np.asarray(transform, dtype=np.float64)[:3, 3]
     lever = p @ R.T                       # R p_i: inlier positions relative to the sensor, map axes
     residuals = q - (lever + t)
@@ -316,7 +345,7 @@ def pose_covariance(source_points: np.ndarray, target_points: np.ndarray, transf
     eigenvalues, eigenvectors = np.linalg.eigh(information)
     # Tiny eigenvalues are unconstrained directions: their variance is capped, not infinite.
     variances = np.minimum(sigma2 / np.maximum(eigenvalues, sigma2 / MAX_VARIANCE), MAX_VARIANCE)
-    covariance = (eigenvectors * variances) @ eigenvectors.T
+    covariance = (eigenvectors * variances) @ eigenvectors.T + np.diag(floor_variances)
     return (covariance + covariance.T) / 2
 
 
