@@ -1,0 +1,210 @@
+"""cvsd_ros.map_cache: round trip, keys, damaged entries, atomic replacement."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cvsd_model.registration import Registrator
+from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene
+from cvsd_ros import map_cache
+from cvsd_ros.map_cache import MapCache, cache_key, checkpoint_identity
+from cvsd_ros.relocalizer import MapSettings, build_map, map_fingerprint
+
+SETTINGS = MapSettings(voxel_size=0.3, submap_size=30.0, submap_overlap=10.0, min_submap_points=200)
+FAST = {"matching.num_superpoints": 256, "matching.top_k": 128, "fpfh.voxel_size": 0.5,
+        "ransac.num_hypotheses": 500, "lgr.iterations": 10}
+
+
+@pytest.fixture(scope="module")
+def registrator() -> Registrator:
+    return Registrator(**FAST)
+
+
+@pytest.fixture(scope="module")
+def map_points() -> np.ndarray:
+    scene = make_urban_scene(seed=2, size_m=60.0)
+    lidar = SpinningLidar(beams=16, horizontal_resolution_deg=1.0, max_range=40.0)
+    return make_map(scene, scene.random_sensor_poses(3, seed=1), lidar, voxel_size=0.3)
+
+
+@pytest.fixture(scope="module")
+def prepared(map_points, registrator):
+    built = build_map(map_points, SETTINGS, registrator)
+    assert len(built.submaps) >= 2, "the fixture map should split into several submaps"
+    return built
+
+
+def assert_same_map(a, b) -> None:
+    assert (a.fingerprint, a.num_input_points, a.num_points) == (b.fingerprint, b.num_input_points, b.num_points)
+    assert a.describe_seconds == pytest.approx(b.describe_seconds)
+    assert len(a.submaps) == len(b.submaps)
+    for s, t in zip(a.submaps, b.submaps):
+        assert s.index == t.index
+        np.testing.assert_array_equal(s.origin, t.origin)
+        assert s.bounds == t.bounds
+        np.testing.assert_array_equal(s.points, t.points)
+        assert s.points.dtype == t.points.dtype == np.float32
+        assert torch.equal(s.descriptors.points, t.descriptors.points)
+        assert torch.equal(s.descriptors.features, t.descriptors.features)
+        assert s.descriptors.num_input_points == t.descriptors.num_input_points
+        assert sorted(s.descriptors.extras) == sorted(t.descriptors.extras)
+        for name in s.descriptors.extras:
+            assert torch.equal(s.descriptors.extras[name], t.descriptors.extras[name])
+
+
+def test_round_trip_equal_and_registers_the_same(tmp_path, map_points, prepared, registrator):
+    cache = MapCache(tmp_path / "maps")
+    key = cache_key(map_fingerprint(map_points, SETTINGS), registrator)
+    assert cache.load(key) is None and "no entry" in cache.last_reason
+    entry = cache.save(key, prepared)
+    assert entry == tmp_path / "maps" / key.digest
+    assert sorted(p.name for p in entry.iterdir()) == ["meta.json", "tensors.safetensors"]
+    loaded = cache.load(key)
+    assert loaded is not None and cache.last_reason == ""
+    assert_same_map(prepared, loaded)
+    # The loaded descriptors are usable as they are: the same registration result.
+    query = prepared.submaps[0].points
+    a = registrator.register(query, prepared.submaps[0].descriptors)
+    b = registrator.register(query, loaded.submaps[0].descriptors)
+    np.testing.assert_array_equal(a.transform, b.transform)
+    # The metadata is plain JSON with the key parts in clear.
+    meta = json.loads((entry / "meta.json").read_text())
+    assert meta["key"]["map_fingerprint"] == map_fingerprint(map_points, SETTINGS)
+    assert meta["key"]["recipe"]["matching.num_superpoints"] == 256
+    assert meta["key"]["checkpoint"] is None
+
+
+def test_key_changes_with_points_settings_recipe_and_not_otherwise(map_points, registrator):
+    fingerprint = map_fingerprint(map_points, SETTINGS)
+    base = cache_key(fingerprint, registrator)
+    assert cache_key(fingerprint, registrator).digest == base.digest            # deterministic
+    moved = map_points.copy()
+    moved[0, 0] += 0.01
+    assert cache_key(map_fingerprint(moved, SETTINGS), registrator).digest != base.digest
+    other_settings = MapSettings(0.3, 30.0, 12.0, 200)
+    assert cache_key(map_fingerprint(map_points, other_settings), registrator).digest != base.digest
+    for override in ({"fpfh.feature_radius": 2.0}, {"matching.num_superpoints": 300},
+                     {"ransac.num_hypotheses": 1000}):
+        other = Registrator(**{**FAST, **override})
+        assert cache_key(fingerprint, other).digest != base.digest, override
+
+
+def test_key_follows_checkpoint_contents_not_path(tmp_path, map_points, monkeypatch):
+    a = tmp_path / "a" / "model.safetensors"
+    b = tmp_path / "b" / "model.safetensors"
+    for path in (a, b):
+        path.parent.mkdir()
+        path.write_bytes(b"weights-1")
+        (path.parent / "config.json").write_text("{}")
+    assert checkpoint_identity(a.parent) == checkpoint_identity(b.parent)
+    before = checkpoint_identity(a.parent)
+    b.write_bytes(b"weights-2")
+    os.utime(b, ns=(1, 1))  # a new mtime as well: the memo is keyed by (path, size, mtime)
+    assert checkpoint_identity(b.parent)["model.safetensors"] != before["model.safetensors"]
+    with pytest.raises(FileNotFoundError):
+        checkpoint_identity(tmp_path / "missing")
+
+    # The key carries it for the cvsd backend (a registrator stand-in: building the real
+    # backend needs a loadable network, which key_parts does not).
+    class Config:
+        backend = "cvsd"
+
+        class cvsd:
+            checkpoint = str(a.parent)
+
+    class FakeRegistrator:
+        config = Config()
+        backend = object()
+        diagnostics = {"precision": "float32"}
+
+    monkeypatch.setattr(map_cache, "flatten", lambda config: {"backend": "cvsd", "cvsd.checkpoint": "x"})
+    k1 = cache_key("f", FakeRegistrator())
+    Config.cvsd.checkpoint = str(b.parent)
+    k2 = cache_key("f", FakeRegistrator())
+    assert k1.parts["checkpoint"]["model.safetensors"] != k2.parts["checkpoint"]["model.safetensors"]
+    assert k1.digest != k2.digest
+    FakeRegistrator.diagnostics = {"precision": "bfloat16"}
+    assert cache_key("f", FakeRegistrator()).digest != k2.digest
+
+
+@pytest.mark.parametrize("damage", ["truncate_tensors", "flip_tensor_byte", "bad_json", "no_meta",
+                                    "other_version", "other_key_parts", "shape_mismatch"])
+def test_damaged_entry_is_ignored_with_a_reason_and_rewritten(tmp_path, map_points, prepared, registrator, damage):
+    logged = []
+    cache = MapCache(tmp_path, log=logged.append)
+    key = cache_key(map_fingerprint(map_points, SETTINGS), registrator)
+    entry = cache.save(key, prepared)
+    tensors, meta_path = entry / "tensors.safetensors", entry / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    if damage == "truncate_tensors":
+        tensors.write_bytes(tensors.read_bytes()[: tensors.stat().st_size // 2])
+    elif damage == "flip_tensor_byte":
+        data = bytearray(tensors.read_bytes())
+        data[-5] ^= 0xFF
+        tensors.write_bytes(bytes(data))
+    elif damage == "bad_json":
+        meta_path.write_text("{not json")
+    elif damage == "no_meta":
+        meta_path.unlink()
+    elif damage == "other_version":
+        meta["format_version"] = 999
+        meta_path.write_text(json.dumps(meta))
+    elif damage == "other_key_parts":
+        meta["key"]["recipe"]["fpfh.voxel_size"] = 0.25
+        meta_path.write_text(json.dumps(meta))
+    elif damage == "shape_mismatch":
+        meta["submaps"][0]["num_points"] += 1
+        meta_path.write_text(json.dumps(meta))
+    assert cache.load(key) is None
+    reason = cache.last_reason
+    expected = {"truncate_tensors": "corrupt", "flip_tensor_byte": "does not match the hash",
+                "bad_json": "not valid JSON", "no_meta": "no meta.json", "other_version": "format version",
+                "other_key_parts": "key parts differ (recipe)", "shape_mismatch": "points shape"}[damage]
+    assert expected in reason, reason
+    assert logged and expected in logged[-1]
+    cache.save(key, prepared)                     # rewritten in place
+    loaded = cache.load(key)
+    assert loaded is not None, cache.last_reason
+    assert_same_map(prepared, loaded)
+
+
+def test_save_is_atomic_an_interrupted_save_keeps_the_old_entry(tmp_path, map_points, prepared, registrator,
+                                                             monkeypatch):
+    cache = MapCache(tmp_path)
+    key = cache_key(map_fingerprint(map_points, SETTINGS), registrator)
+    cache.save(key, prepared)
+    smaller = type(prepared)(prepared.fingerprint, prepared.num_input_points, prepared.num_points,
+                             prepared.submaps[:1], prepared.describe_seconds)
+
+    import safetensors.torch
+
+    def crash(tensors, filename, metadata=None):
+        Path(filename).write_bytes(b"half a file")
+        raise KeyboardInterrupt("power cut")
+
+    monkeypatch.setattr(safetensors.torch, "save_file", crash)
+    with pytest.raises(KeyboardInterrupt):
+        cache.save(key, smaller)
+    monkeypatch.undo()
+    assert [p.name for p in tmp_path.iterdir()] == [key.digest]   # no temporary left behind
+    still = cache.load(key)
+    assert still is not None and len(still.submaps) == len(prepared.submaps)
+    cache.save(key, smaller)                                      # a completed save replaces it
+    assert len(cache.load(key).submaps) == 1
+    assert [p.name for p in tmp_path.iterdir()] == [key.digest]
+
+
+def test_bad_key_and_undescribed_map_are_refused(tmp_path, prepared):
+    cache = MapCache(tmp_path)
+    with pytest.raises(ValueError, match="hex digest"):
+        cache.path("../etc")
+    bare = type(prepared)(prepared.fingerprint, 1, 1, [type(prepared.submaps[0])(
+        0, np.zeros(3), (0.0, 0.0, 1.0, 1.0), np.zeros((5, 4), np.float32))])
+    with pytest.raises(ValueError, match="no descriptors"):
+        cache.save("ab12", bare)
+    assert not any(tmp_path.iterdir())
