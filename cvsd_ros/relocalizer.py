@@ -9,17 +9,22 @@ that tests can drive it directly:
   (`SubmapMap`) is cached under a fingerprint of the map's points: a map that arrives again
   unchanged (a transient_local re-delivery, a restarted map server) is not described again; a
   different map replaces it.
-- **Prior** (`Prior`, `SubmapMap.select`): a pose hint (from ``/initialpose``) restricts the search
-  to submaps whose XY footprint comes within the search radius of the hint. After each accepted
-  pose the hint moves to that pose, because the sensor is next seen near where it was last found.
-- **Registration** (`Relocalizer.localize`): the query is described once and registered against
-  every selected submap; the result with the highest confidence (then most inliers) wins.
-  Confidence below ``min_confidence`` is reported but not accepted.
-- **Covariance** (`pose_covariance`): see its docstring.
-- **Worker** (`Relocalizer.start`/`submit_query`/`submit_map`): one thread does all the slow work.
-  Queries go into a slot of size one: a new query replaces the waiting one (counted as dropped),
-  so the newest query always wins, memory stays bounded and the caller never blocks. Maps have
-  their own slot of size one and go first, because no query can be answered against a stale map.
+- **Search** (`cvsd_ros.tracking`, `SubmapMap.select`): where the next query is searched: the
+  whole map, or after a fix / an ``initialpose`` hint the submaps near the pose odometry
+  predicts, widening after failures (the rule is in cvsd_ros.tracking's docstring).
+- **Registration** (`Relocalizer.localize`): the query is described once; with more submaps in
+  the search region than ``screen_keep``, all are screened cheaply by descriptor agreement
+  (cvsd_ros.map_search) and only the best few are registered (RANSAC + LGR). The confident
+  result that agrees with the prediction wins, then the most confident; every registered
+  submap's result is kept as a ranked candidate. Poses are reported for the base frame
+  (``T_map_sensor * T_base_sensor^-1``) and, with odometry, as ``map -> odom``.
+- **Covariance** (`pose_covariance`, `covariance_at_base`): see their docstrings.
+- **Workers** (`Relocalizer.start`/`submit_query`/`submit_map`): one thread registers queries,
+  another prepares maps, so a new map is described in the background while the current one
+  keeps serving. Queries go into a slot of size one: a new query replaces the waiting one
+  (counted as dropped), so the newest query always wins, memory stays bounded and the caller
+  never blocks. A query older than ``max_scan_age`` when it arrives or when its turn comes is
+  dropped (counted). With a ``map_cache`` a map described once is read from disk next time.
 """
 from __future__ import annotations
 
@@ -37,6 +42,7 @@ import torch
 from cvsd_model import sampling
 
 from cvsd_model.registration import Registrator, RegistrationResult
+from cvsd_ros.tracking import Hint, SearchPolicy, SearchRegion, SearchSettings, se3_inverse
 
 __all__ = [
     "MODES",
@@ -44,8 +50,11 @@ __all__ = [
     "MapSettings",
     "Submap",
     "SubmapMap",
-    "Prior",
+    "Candidate",
+    "FrameError",
     "Localization",
+    "RelocalizeTicket",
+    "covariance_at_base",
     "QueryJob",
     "RelocalizerStats",
     "Relocalizer",
@@ -132,15 +141,17 @@ class SubmapMap:
     submaps: list[Submap]
     describe_seconds: float = 0.0
 
-    def select(self, prior: Optional["Prior"]) -> list[Submap]:
-        """Submaps to search: all without a prior; else those within the prior's radius, or the
-        nearest one when none is (a hint slightly off the map still means "near here")."""
-        if prior is None or not self.submaps:
+    def select(self, region: Optional[SearchRegion]) -> list[Submap]:
+        """Submaps to search: all for a global region (or None); else those whose footprint comes
+        within the region's radius of its centre, or the nearest one when none does (a prediction
+        slightly off the map still means "near here")."""
+        if region is None or region.is_global or not self.submaps:
             return list(self.submaps)
-        near = [s for s in self.submaps if s.distance_xy(prior.x, prior.y) <= prior.radius]
+        x, y = region.centre_xy
+        near = [s for s in self.submaps if s.distance_xy(x, y) <= region.radius]
         if near:
             return near
-        return [min(self.submaps, key=lambda s: s.distance_xy(prior.x, prior.y))]
+        return [min(self.submaps, key=lambda s: s.distance_xy(x, y))]
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -349,53 +360,88 @@ def pose_covariance(source_points: np.ndarray, target_points: np.ndarray, transf
     return (covariance + covariance.T) / 2
 
 
+def covariance_at_base(covariance: np.ndarray, T_map_sensor: np.ndarray, T_map_base: np.ndarray) -> np.ndarray:
+    """Move a pose covariance (pose_covariance's parameterisation: map-axis translation, rotation
+    about the pose's own origin) from the sensor to the base frame rigidly attached to it.
+
+    Rotating the rigid pair by phi about the sensor moves the base by phi x r, r = t_base - t_sensor
+    (map axes); so d(t_base) = dt - [r]x phi, the rotation is the same, and Cov_base = J Cov J^T
+    with J = [[I, -[r]x], [0, I]].
+    """
+    r = np.asarray(T_map_base, dtype=np.float64)[:3, 3] - np.asarray(T_map_sensor, dtype=np.float64)[:3, 3]
+    J = np.eye(6)
+    J[:3, 3:] = -_skew(r[None])[0]
+    out = J @ np.asarray(covariance, dtype=np.float64) @ J.T
+    return (out + out.T) / 2
+
+
 # ----------------------------------------------------------------------------- results
 
 
-@dataclass(frozen=True)
-class Prior:
-    """A position hint in the map frame: search submaps within `radius` metres of (x, y)."""
-
-    x: float
-    y: float
-    radius: float
-
-    @staticmethod
-    def from_pose(x: float, y: float, covariance_xy: tuple[float, float] | None, min_radius: float) -> "Prior":
-        """Radius = max(min_radius, 3 sigma of the hint's XY covariance): a vague hint searches wider."""
-        radius = float(min_radius)
-        if covariance_xy is not None:
-            var = max(float(covariance_xy[0]), float(covariance_xy[1]), 0.0)
-            if math.isfinite(var):
-                radius = max(radius, 3.0 * math.sqrt(var))
-        return Prior(float(x), float(y), radius)
+class FrameError(RuntimeError):
+    """A transform a query needs (base <- sensor at its stamp) is not available."""
 
 
 @dataclass
 class QueryJob:
-    """One query to register. `stamp` and `frame_id` are passed through untouched (the node
-    stamps the pose with them); `received_at` is time.monotonic() at receipt (for latency)."""
+    """One query to register. `stamp` and `frame_id` are the cloud's header, passed through
+    untouched (every result is reported with them); `received_at` is time.monotonic() at receipt
+    (for latency). `T_base_sensor` (the cloud's frame in base_frame) and `T_odom_base` (odometry
+    at the stamp, None when unknown) are filled in by `Relocalizer.resolve_frames` in the worker,
+    just before registration, when TF at the stamp has had time to arrive."""
 
     points: np.ndarray
     stamp: Any = None
     frame_id: str = ""
     received_at: float = field(default_factory=time.monotonic)
+    T_base_sensor: np.ndarray = field(default_factory=lambda: np.eye(4))
+    T_odom_base: Optional[np.ndarray] = None
+
+    @property
+    def stamp_ns(self) -> int:
+        """The stamp in nanoseconds; 0 for none (an unstamped cloud: its age is unknown)."""
+        if self.stamp is None:
+            return 0
+        if isinstance(self.stamp, (int, np.integer)):
+            return int(self.stamp)
+        return int(self.stamp.sec) * 1_000_000_000 + int(self.stamp.nanosec)
+
+
+@dataclass
+class Candidate:
+    """One searched submap's registration, as a base pose in the map."""
+
+    T_map_base: np.ndarray
+    confidence: float
+    num_inliers: int
+    submap_index: int
+    agrees: bool                 # within the search region's gate of the prediction
 
 
 @dataclass
 class Localization:
-    """The outcome of registering one query against the map."""
+    """The outcome of registering one query against the map.
+
+    `accepted` means: publish it. It needs confidence >= min_confidence and a result that agrees
+    with the search's prediction (see cvsd_ros.tracking); `verdict` says which test failed.
+    """
 
     job: QueryJob
-    transform: np.ndarray        # (4, 4) T_map_query: the query sensor's pose in the map
+    transform: np.ndarray        # (4, 4) T_map_sensor: the query cloud's frame in the map
+    T_map_base: np.ndarray       # (4, 4) the base frame in the map (= transform * T_base_sensor^-1)
+    T_map_odom: Optional[np.ndarray]   # T_map_base * T_odom_base^-1, None without odometry
     confidence: float
-    accepted: bool               # confidence >= min_confidence
+    accepted: bool
+    verdict: str                 # accepted | rejected (low confidence) | inconsistent (see tracking)
     num_inliers: int
     num_correspondences: int
-    covariance: np.ndarray       # (6, 6), see pose_covariance
+    covariance: np.ndarray       # (6, 6) of T_map_base, see pose_covariance and covariance_at_base
     submap_index: int
-    submaps_searched: int
-    registration_seconds: float  # describe query + register against every searched submap
+    submaps_searched: int        # registered with RANSAC + LGR
+    submaps_screened: int        # considered (screened when more than screen_keep)
+    search: SearchRegion
+    candidates: list[Candidate]  # every registered submap's result, best first
+    registration_seconds: float  # describe query + screen + register
     result: RegistrationResult | None = None
 
 
@@ -407,33 +453,67 @@ class RelocalizerStats:
     queries_received: int = 0
     queries_dropped: int = 0          # replaced in the slot by a newer query before registration
     queries_ignored: int = 0          # on_demand mode with no pending request
+    queries_stale: int = 0            # older than max_scan_age when their turn came
     queries_registered: int = 0
     poses_accepted: int = 0
     poses_rejected: int = 0           # below min_confidence
+    poses_inconsistent: int = 0       # confident, but against the search's prediction
     registration_errors: int = 0
+    frame_errors: int = 0             # no base <- sensor transform at the query's stamp
     bad_messages: int = 0             # counted by the caller (malformed input)
     maps_loaded: int = 0
     map_errors: int = 0
+    map_cache_hits: int = 0
     map_input_points: int = 0
     map_points: int = 0
     map_submaps: int = 0
     map_describe_seconds: float = 0.0
+    map_describing: bool = False      # a map is being prepared (the current one keeps serving)
     last_confidence: float = float("nan")
     last_inliers: int = 0
     last_registration_seconds: float = float("nan")
+    last_submaps_searched: int = 0
+    last_submaps_screened: int = 0
+    last_search: str = ""
+    last_candidates: tuple[float, ...] = ()
     last_error: str = ""
     last_query_stamp: Any = None      # stamp of the query behind last_confidence
     pending_queries: int = 0          # 0 or 1: the slot
     busy: bool = False
 
 
+class RelocalizeTicket:
+    """The outcome of the first registration of a query received after a ~/relocalize request."""
+
+    def __init__(self, requested_at: float):
+        self.requested_at = requested_at
+        self._done = threading.Event()
+        self.localization: Localization | None = None
+        self.error: str = ""
+
+    def _finish(self, localization: Localization | None, error: str = "") -> None:
+        self.localization, self.error = localization, error
+        self._done.set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._done.wait(timeout)
+
+
 class Relocalizer:
-    """The relocalization logic with its single worker thread (see the module docstring).
+    """The relocalization logic with its worker threads (see the module docstring).
 
     on_localization(Localization), on_map(SubmapMap) and on_error(stage, message, job) are
-    called from the worker thread (or from the caller's thread for the synchronous `localize`
+    called from the worker threads (or from the caller's thread for the synchronous `localize`
     and `load_map`). They must not block for long; exceptions they raise are logged to the
-    error callback, never kill the worker.
+    error callback, never kill a worker.
+
+    resolve_frames(job) -> job fills QueryJob.T_base_sensor / T_odom_base (the node's TF and
+    odometry lookups; raise FrameError when the base <- sensor transform is missing).
+    now_ns() -> the clock query stamps are compared with (ROS time in the node, so sim time
+    works); with max_scan_age > 0 [s] a query older than that when its turn comes is dropped.
+    screen_keep > 0: when more submaps than that are in the search region, all are screened
+    by descriptor agreement (cvsd_ros.map_search) and only the best screen_keep are registered.
+    map_cache: a cvsd_ros.map_cache.MapCache, so a map described once is not described again.
     """
 
     def __init__(
@@ -443,6 +523,13 @@ class Relocalizer:
         *,
         min_confidence: float = 0.5,
         mode: str = "continuous",
+        search: SearchSettings | None = None,
+        covariance_floor: CovarianceFloor | None = None,
+        screen_keep: int = 0,
+        max_scan_age: float = 0.0,
+        now_ns: Callable[[], int] | None = None,
+        resolve_frames: Callable[[QueryJob], QueryJob] | None = None,
+        map_cache: Any = None,
         on_localization: Callable[[Localization], None] | None = None,
         on_map: Callable[[SubmapMap], None] | None = None,
         on_error: Callable[[str, str, Any], None] | None = None,
@@ -453,6 +540,17 @@ class Relocalizer:
         self._mode = "continuous"
         self.min_confidence = min_confidence
         self.mode = mode
+        self.policy = SearchPolicy(search)
+        self.covariance_floor = covariance_floor
+        if screen_keep < 0:
+            raise ValueError(f"screen_keep must be >= 0, got {screen_keep}")
+        self.screen_keep = int(screen_keep)
+        if not (max_scan_age >= 0 and math.isfinite(max_scan_age)):
+            raise ValueError(f"max_scan_age must be >= 0 s, got {max_scan_age}")
+        self.max_scan_age = float(max_scan_age)
+        self.now_ns = now_ns or time.time_ns
+        self.resolve_frames = resolve_frames or (lambda job: job)
+        self.map_cache = map_cache
         self.on_localization = on_localization or (lambda loc: None)
         self.on_map = on_map or (lambda m: None)
         self.on_error = on_error or (lambda stage, message, job: None)
@@ -462,11 +560,13 @@ class Relocalizer:
         self._query_slot: QueryJob | None = None
         self._map_slot: tuple[np.ndarray, str] | None = None
         self._relocalize_requested = False
+        self._tickets: list[RelocalizeTicket] = []
         self._busy = False
+        self._map_busy = False
         self._closed = False
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
         self._map: SubmapMap | None = None
-        self._prior: Prior | None = None
+        self._screen_index: tuple[str, Any] | None = None
         self._stats = RelocalizerStats()
 
     # -- settings ---------------------------------------------------------------------------
@@ -496,17 +596,18 @@ class Relocalizer:
     def map(self) -> SubmapMap | None:
         return self._map
 
-    @property
-    def prior(self) -> Prior | None:
-        return self._prior
-
-    def set_prior(self, prior: Prior | None) -> None:
-        with self._lock:
-            self._prior = prior
+    def set_hint(self, hint: Hint | None, T_odom_base: Optional[np.ndarray] = None, min_radius: float = 0.0) -> float:
+        """Anchor the search on a pose hint (None: forget every anchor, search the whole map).
+        Returns the radius searched around it."""
+        if hint is None:
+            self.policy.clear()
+            return math.inf
+        return self.policy.set_hint(hint, T_odom_base, min_radius)
 
     def stats(self) -> RelocalizerStats:
         with self._lock:
-            return replace(self._stats, pending_queries=int(self._query_slot is not None), busy=self._busy)
+            return replace(self._stats, pending_queries=int(self._query_slot is not None), busy=self._busy,
+                           map_describing=self._map_busy or self._map_slot is not None)
 
     def count_bad_message(self, message: str) -> None:
         """Record malformed input the caller rejected before it reached the relocalizer."""
@@ -514,55 +615,114 @@ class Relocalizer:
             self._stats.bad_messages += 1
             self._stats.last_error = message
 
-    # -- synchronous work (worker thread, or tests) -----------------------------------------
+    def is_stale(self, job: QueryJob) -> bool:
+        """Older than max_scan_age (never for max_scan_age 0 or an unstamped query)."""
+        if self.max_scan_age <= 0 or job.stamp_ns <= 0:
+            return False
+        return (self.now_ns() - job.stamp_ns) > self.max_scan_age * 1e9
+
+    def count_stale(self, job: QueryJob) -> None:
+        with self._lock:
+            self._stats.queries_stale += 1
+            age = (self.now_ns() - job.stamp_ns) / 1e9
+            self._stats.last_error = f"query of {age:.2f} s dropped: older than max_scan_age {self.max_scan_age} s"
+
+    # -- synchronous work (worker threads, or tests) ----------------------------------------
 
     def load_map(self, points: np.ndarray, source: str = "") -> SubmapMap:
-        """Prepare and install a map now; unchanged maps (same fingerprint) are not redone."""
+        """Prepare and install a map now; unchanged maps (same fingerprint) are not redone, and
+        with a map_cache a map described before (same points, settings, recipe, checkpoint) is
+        read from disk instead of being described again. The current map keeps serving queries
+        until the new one is ready."""
         points = np.asarray(points, dtype=np.float32)
         fingerprint = map_fingerprint(points, self.map_settings)
         current = self._map
         if current is not None and current.fingerprint == fingerprint:
             return current
         with self._lock:
-            self._stats.state = "describing_map"
+            if self._map is None:
+                self._stats.state = "describing_map"
         try:
-            prepared = build_map(points, self.map_settings, self.registrator, fingerprint,
-                                 cancelled=lambda: self._closed)
+            prepared, cached = None, False
+            if self.map_cache is not None:
+                from cvsd_ros.map_cache import cache_key
+
+                key = cache_key(fingerprint, self.registrator)
+                prepared = self.map_cache.load(key)
+                cached = prepared is not None
+            if prepared is None:
+                prepared = build_map(points, self.map_settings, self.registrator, fingerprint,
+                                     cancelled=lambda: self._closed)
+                if self.map_cache is not None:
+                    try:
+                        self.map_cache.save(key, prepared)
+                    except OSError as exc:  # a full or read-only disk costs a describe next time, nothing more
+                        with self._lock:
+                            self._stats.last_error = f"map cache: cannot write: {exc}"
         except Cancelled:
             raise
         except Exception as exc:
             with self._lock:
                 self._stats.map_errors += 1
                 self._stats.last_error = f"map{(' ' + source) if source else ''}: {exc}"
-                self._stats.state = "waiting_for_query" if self._map is not None else "waiting_for_map"
+                self._stats.state = self._stats.state if self._map is not None else "waiting_for_map"
             raise
+        lo = np.min([s.bounds[:2] for s in prepared.submaps], axis=0)
+        hi = np.max([s.bounds[2:] for s in prepared.submaps], axis=0)
         with self._lock:
             self._map = prepared
+            # Anchors belong to the old map; a new map is searched from scratch.
+            self.policy.clear()
+            self.policy.map_extent = float(np.hypot(*(hi - lo)))
             self._stats.maps_loaded += 1
+            self._stats.map_cache_hits += int(cached)
             self._stats.map_input_points = prepared.num_input_points
             self._stats.map_points = prepared.num_points
             self._stats.map_submaps = len(prepared.submaps)
             self._stats.map_describe_seconds = prepared.describe_seconds
-            self._stats.state = "waiting_for_query"
+            if self._stats.state in ("waiting_for_map", "describing_map"):
+                self._stats.state = "waiting_for_query"
         return prepared
+
+    def _search_submaps(self, current: SubmapMap, region: SearchRegion, query) -> tuple[list[Submap], int]:
+        """The submaps to register: those in the region, screened down to screen_keep."""
+        in_region = current.select(region)
+        if self.screen_keep and len(in_region) > self.screen_keep:
+            from cvsd_ros.map_search import ScreeningIndex, rank_submaps
+
+            # The submaps' descriptors are stacked once per map, not per query.
+            if self._screen_index is None or self._screen_index[0] != current.fingerprint:
+                self._screen_index = (current.fingerprint,
+                                      ScreeningIndex(current.submaps, device=query.features.device))
+            ranked = rank_submaps(query, in_region, keep=self.screen_keep, index=self._screen_index[1])
+            return [submap for submap, _ in ranked], len(in_region)
+        return in_region, len(in_region)
 
     def localize(self, job: QueryJob | np.ndarray) -> Localization:
         """Register one query against the current map (raises RuntimeError without a map,
-        ValueError for a query too small to describe)."""
+        FrameError without its base <- sensor transform, ValueError for a query too small to
+        describe)."""
         if not isinstance(job, QueryJob):
             job = QueryJob(points=np.asarray(job, dtype=np.float32))
         current = self._map
         if current is None:
             raise RuntimeError("no map loaded yet")
-        with self._lock:
-            prior = self._prior
-        candidates = current.select(prior)
+        try:
+            job = self.resolve_frames(job)
+        except FrameError as exc:
+            with self._lock:
+                self._stats.frame_errors += 1
+                self._stats.last_error = f"frames: {exc}"
+            raise
+        region = self.policy.region(job.T_odom_base)
         start = time.perf_counter()
         try:
             query = self.registrator.describe(job.points)
-            best: tuple[RegistrationResult, Submap] | None = None
+            submaps, screened = self._search_submaps(current, region, query)
+            candidates: list[tuple[Candidate, RegistrationResult, Submap, np.ndarray]] = []
             failures = []
-            for submap in candidates:
+            T_sensor_base = se3_inverse(job.T_base_sensor)
+            for submap in submaps:
                 if self._closed:
                     raise Cancelled("registration abandoned")
                 try:
@@ -570,34 +730,47 @@ class Relocalizer:
                 except ValueError as exc:  # e.g. no correspondences with this tile
                     failures.append(str(exc))
                     continue
-                if best is None or (result.confidence, result.num_inliers) > (best[0].confidence, best[0].num_inliers):
-                    best = (result, submap)
-            if best is None:
-                raise ValueError(f"registration failed against all {len(candidates)} submaps: {failures[0]}")
+                T_map_sensor = np.asarray(result.transform, dtype=np.float64).copy()
+                T_map_sensor[:3, 3] += submap.origin
+                T_map_base = T_map_sensor @ T_sensor_base
+                candidate = Candidate(T_map_base, float(result.confidence), int(result.num_inliers),
+                                      submap.index, region.agrees(T_map_base))
+                candidates.append((candidate, result, submap, T_map_sensor))
+            if not candidates:
+                detail = failures[0] if failures else "no submap within the search region"
+                raise ValueError(f"registration failed against all {len(submaps)} searched submaps: {detail}")
         except Cancelled:
             raise
         except Exception as exc:
+            verdict = self.policy.record(region, False, None, job.T_odom_base)
             with self._lock:
                 self._stats.queries_registered += 1
                 self._stats.last_query_stamp = job.stamp
                 self._stats.registration_errors += 1
                 self._stats.last_error = f"registration: {exc}"
+                self._stats.last_search = region.reason
                 self._stats.state = "registration_failed"
             raise
         seconds = time.perf_counter() - start
-        result, submap = best
-        T_local_query = np.asarray(result.transform, dtype=np.float64)
-        T_map_local = np.eye(4)
-        T_map_local[:3, 3] = submap.origin
-        T_map_query = T_map_local @ T_local_query
-        covariance = pose_covariance(
-            result.inlier_source_points, np.asarray(result.inlier_target_points) + submap.origin, T_map_query
-        )
-        accepted = bool(result.confidence >= self._min_confidence)
+        threshold = self._min_confidence
+        # Best first: a confident result that agrees with the prediction, then confidence, inliers.
+        candidates.sort(key=lambda c: (c[0].confidence >= threshold and c[0].agrees, c[0].confidence,
+                                       c[0].num_inliers), reverse=True)
+        best, result, submap, T_map_sensor = candidates[0]
+        confident = bool(best.confidence >= threshold)
+        verdict = self.policy.record(region, confident, best.T_map_base, job.T_odom_base)
+        accepted = verdict == "accepted"
+        covariance = pose_covariance(result.inlier_source_points,
+                                     np.asarray(result.inlier_target_points) + submap.origin, T_map_sensor,
+                                     floor=self.covariance_floor)
+        covariance = covariance_at_base(covariance, T_map_sensor, best.T_map_base)
+        T_map_odom = None if job.T_odom_base is None else best.T_map_base @ se3_inverse(job.T_odom_base)
         localization = Localization(
-            job=job, transform=T_map_query, confidence=float(result.confidence), accepted=accepted,
-            num_inliers=int(result.num_inliers), num_correspondences=int(result.num_correspondences),
-            covariance=covariance, submap_index=submap.index, submaps_searched=len(candidates),
+            job=job, transform=T_map_sensor, T_map_base=best.T_map_base, T_map_odom=T_map_odom,
+            confidence=best.confidence, accepted=accepted, verdict=verdict,
+            num_inliers=best.num_inliers, num_correspondences=int(result.num_correspondences),
+            covariance=covariance, submap_index=submap.index, submaps_searched=len(submaps),
+            submaps_screened=screened, search=region, candidates=[c[0] for c in candidates],
             registration_seconds=seconds, result=result,
         )
         with self._lock:
@@ -606,44 +779,63 @@ class Relocalizer:
             self._stats.last_confidence = localization.confidence
             self._stats.last_inliers = localization.num_inliers
             self._stats.last_registration_seconds = seconds
+            self._stats.last_submaps_searched = len(submaps)
+            self._stats.last_submaps_screened = screened
+            self._stats.last_search = region.reason
+            self._stats.last_candidates = tuple(c.confidence for c in localization.candidates)
             if accepted:
                 self._stats.poses_accepted += 1
                 self._stats.state = "localized"
-                if self._prior is not None:
-                    self._prior = Prior(float(T_map_query[0, 3]), float(T_map_query[1, 3]), self._prior.radius)
+            elif verdict == "inconsistent":
+                self._stats.poses_inconsistent += 1
+                self._stats.state = "inconsistent"
             else:
                 self._stats.poses_rejected += 1
                 self._stats.state = "low_confidence"
         return localization
 
-    # -- the worker -------------------------------------------------------------------------
+    # -- the workers ------------------------------------------------------------------------
 
     def start(self) -> None:
-        if self._thread is not None:
+        if self._threads:
             return
-        self._thread = threading.Thread(target=self._run, name="relocalizer", daemon=True)
-        self._thread.start()
+        self._closed = False
+        self._threads = [threading.Thread(target=self._run_queries, name="relocalizer", daemon=True),
+                         threading.Thread(target=self._run_maps, name="relocalizer-map", daemon=True)]
+        for thread in self._threads:
+            thread.start()
 
     def stop(self, timeout: float | None = 30.0) -> None:
-        """Stop the worker: waiting jobs are discarded and the job in progress is abandoned at
-        its next submap (one describe/register call at most)."""
+        """Stop the workers: waiting jobs are discarded and the jobs in progress are abandoned at
+        their next submap (one describe/register call at most). Open tickets are answered."""
         with self._wake:
             self._closed = True
+            self._query_slot = None
+            self._map_slot = None
+            tickets, self._tickets = self._tickets, []
             self._wake.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout)
+        for ticket in tickets:
+            ticket._finish(None, "the relocalizer stopped")
+        for thread in self._threads:
+            thread.join(timeout)
+        self._threads = []
 
     def submit_map(self, points: np.ndarray, source: str = "") -> None:
-        """Queue a map for the worker (a newer map replaces one not yet started)."""
+        """Queue a map for the map worker (a newer map replaces one not yet started)."""
         with self._wake:
             self._map_slot = (np.asarray(points, dtype=np.float32), source)
             self._wake.notify_all()
 
-    def request_relocalize(self) -> None:
-        """on_demand mode: register the next query that arrives (in continuous mode every
-        query is registered anyway)."""
+    def request_relocalize(self) -> RelocalizeTicket:
+        """Forget every anchor and search the whole map; in on_demand mode, register the next
+        query that arrives. The ticket is answered by the first registration of a query received
+        after this call (or its failure)."""
+        self.policy.clear()
+        ticket = RelocalizeTicket(time.monotonic())
         with self._lock:
             self._relocalize_requested = True
+            self._tickets.append(ticket)
+        return ticket
 
     @property
     def relocalize_requested(self) -> bool:
@@ -651,8 +843,13 @@ class Relocalizer:
 
     def submit_query(self, job: QueryJob) -> str:
         """Offer a query to the worker without blocking. Returns what happened to it:
-        'queued', 'replaced' (queued; an older waiting query was dropped) or 'ignored'
-        (on_demand mode and no relocalization requested)."""
+        'queued', 'replaced' (queued; an older waiting query was dropped), 'ignored'
+        (on_demand mode and no relocalization requested) or 'stale' (older than max_scan_age)."""
+        if self.is_stale(job):
+            with self._wake:
+                self._stats.queries_received += 1
+            self.count_stale(job)
+            return "stale"
         with self._wake:
             self._stats.queries_received += 1
             if self._mode == "on_demand":
@@ -673,56 +870,71 @@ class Relocalizer:
         for a map that has not arrived does not count as work. True if idle in time."""
         deadline = time.monotonic() + timeout
         with self._wake:
-            while self._busy or self._map_slot is not None or (self._query_slot is not None and self._map is not None):
+            while (self._busy or self._map_busy or self._map_slot is not None
+                   or (self._query_slot is not None and self._map is not None)):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
                 self._wake.wait(min(remaining, 0.05))
             return True
 
-    def _next_job(self):
-        # Called with the lock held. Maps first: a query is only worth answering on the newest map.
-        if self._map_slot is not None:
-            job, self._map_slot = self._map_slot, None
-            return "map", job
-        if self._query_slot is not None and self._map is not None:
-            job, self._query_slot = self._query_slot, None
-            return "query", job
-        return None
-
-    def _run(self) -> None:
+    def _run_maps(self) -> None:
         while True:
             with self._wake:
-                while not self._closed and (task := self._next_job()) is None:
+                while not self._closed and self._map_slot is None:
                     self._wake.wait()
                 if self._closed:
                     return
-                self._busy = True
-            kind, job = task
+                (points, source), self._map_slot = self._map_slot, None
+                self._map_busy = True
             try:
-                if kind == "map":
-                    points, source = job
-                    try:
-                        prepared = self.load_map(points, source)
-                    except Cancelled:
-                        return
-                    except Exception as exc:  # bad map: report, keep the previous one
-                        self._safe_call(self.on_error, "map", f"{exc}", source)
-                    else:
-                        self._safe_call(self.on_map, prepared)
+                try:
+                    prepared = self.load_map(points, source)
+                except Cancelled:
+                    return
+                except Exception as exc:  # bad map: report, keep the previous one
+                    self._safe_call(self.on_error, "map", f"{exc}", source)
                 else:
-                    try:
-                        localization = self.localize(job)
-                    except Cancelled:
-                        return
-                    except Exception as exc:
-                        self._safe_call(self.on_error, "registration", f"{exc}", job)
-                    else:
-                        self._safe_call(self.on_localization, localization)
+                    self._safe_call(self.on_map, prepared)
+            finally:
+                with self._wake:
+                    self._map_busy = False
+                    self._wake.notify_all()
+
+    def _run_queries(self) -> None:
+        while True:
+            with self._wake:
+                while not self._closed and (self._query_slot is None or self._map is None):
+                    self._wake.wait()
+                if self._closed:
+                    return
+                job, self._query_slot = self._query_slot, None
+                self._busy = True
+            try:
+                if self.is_stale(job):  # it waited too long in the slot (a slow registration before it)
+                    self.count_stale(job)
+                    continue
+                try:
+                    localization = self.localize(job)
+                except Cancelled:
+                    return
+                except Exception as exc:
+                    self._answer_tickets(job, None, f"{exc}")
+                    self._safe_call(self.on_error, "registration", f"{exc}", job)
+                else:
+                    self._answer_tickets(job, localization)
+                    self._safe_call(self.on_localization, localization)
             finally:
                 with self._wake:
                     self._busy = False
                     self._wake.notify_all()
+
+    def _answer_tickets(self, job: QueryJob, localization: Localization | None, error: str = "") -> None:
+        with self._lock:
+            due = [t for t in self._tickets if job.received_at >= t.requested_at]
+            self._tickets = [t for t in self._tickets if t not in due]
+        for ticket in due:
+            ticket._finish(localization, error)
 
     def _safe_call(self, callback, *args) -> None:
         try:

@@ -18,6 +18,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -60,6 +61,11 @@ FAST_PARAMS = [Parameter(f"recipe.{key}", value=value) for key, value in FAST_RE
     Parameter("submap_size", value=0.0),  # the 40 m test town is one submap
     Parameter("map_voxel_size", value=0.3),
     Parameter("diagnostics_period", value=0.2),
+    # The queries below are simulated scans in a 'velodyne' frame with no TF tree and 2023 stamps:
+    # the sensor is the base (identity extrinsic) and stamps are not aged. Frames and stale scans
+    # have their own tests.
+    Parameter("extrinsic_source", value="static"),
+    Parameter("max_scan_age", value=0.0),
 ]
 
 
@@ -77,7 +83,11 @@ def town() -> np.ndarray:
 
 
 def build_node(context, overrides=(), **kwargs) -> RegisterNode:
-    return RegisterNode(context=context, parameter_overrides=list(overrides), **kwargs)
+    overrides = list(overrides)
+    # Tests never share the user's map cache (~/.cache/cvsd_ros/maps): off unless a test names one.
+    if not any(p.name == "map_cache_dir" for p in overrides):
+        overrides.append(Parameter("map_cache_dir", value=""))
+    return RegisterNode(context=context, parameter_overrides=overrides, **kwargs)
 
 
 class Recorder:
@@ -131,6 +141,9 @@ def test_parameters_have_descriptors_and_documented_defaults(context):
                 assert descriptor.floating_point_range or descriptor.integer_range, name
             expected = yaml_params[name] if name in yaml_params else recipe_yaml[
                 {"backend": "backend", "checkpoint": "cvsd.checkpoint"}[name]]
+            if name == "map_cache_dir":  # build_node turns the user's cache off
+                assert expected == "~/.cache/cvsd_ros/maps" and node.get_parameter(name).value == ""
+                continue
             assert node.get_parameter(name).value == expected, name
         # Every recipe key is a read-only recipe.* parameter defaulting to config/cvsd_reg.yaml.
         for key, value in recipe_yaml.items():
@@ -251,24 +264,38 @@ def test_on_demand_relocalize_and_initialpose(context, town):
 
         hint = PoseWithCovarianceStamped()
         hint.header.frame_id = "odom"
+        hint.pose.pose.orientation.w = 1.0
         node.on_initialpose(hint)
-        assert node.relocalizer.prior is None  # wrong frame: rejected, counted
+        assert not node.relocalizer.policy.anchored  # wrong frame: rejected, counted
         assert node.relocalizer.stats().bad_messages == 1
         hint.header.frame_id = "map"
         hint.pose.pose.position.x, hint.pose.pose.position.y = -1.0, 2.0
         hint.pose.covariance[0] = hint.pose.covariance[7] = 400.0  # sigma 20 m -> 60 m radius
         node.on_initialpose(hint)
-        assert node.relocalizer.prior.radius == pytest.approx(60.0)
+        region = node.relocalizer.policy.region(None)
+        assert region.reason == "hint" and region.radius == pytest.approx(60.0)
+        assert region.centre_xy == pytest.approx((-1.0, 2.0))
 
-        response = node.on_relocalize(Trigger.Request(), Trigger.Response())
-        assert response.success and "next query" in response.message
-        assert node.relocalizer.prior is None  # relocalize searches the whole map
+        # ~/relocalize answers with the outcome of the next registration, so it runs in a thread
+        # here (the node's executor gives it its own callback group).
+        answer = {}
+        caller = threading.Thread(target=lambda: answer.setdefault(
+            "response", node.on_relocalize(Trigger.Request(), Trigger.Response())))
+        caller.start()
+        time.sleep(0.2)
+        assert not node.relocalizer.policy.anchored  # relocalize searches the whole map
         node.on_query(cloud)
         node.on_query(cloud)  # only one query per request
+        caller.join(60)
+        response = answer["response"]
+        assert response.success and response.message.startswith("accepted"), response.message
         assert node.relocalizer.wait_idle(60)
         assert len(recorder.poses) == 1 and len(recorder.confidences) == 1
         rte, rre = pose_errors(pose_to_matrix(recorder.poses[0].pose), T_true)
         assert rte < 0.3 and rre < 1.0
+        # The answer names the pose that was published.
+        x, y = recorder.poses[0].pose.position.x, recorder.poses[0].pose.position.y
+        assert f"({x:.2f}, {y:.2f}," in response.message
         assert node.relocalizer.stats().queries_ignored == 2
     finally:
         node.destroy_node()
@@ -504,7 +531,8 @@ def test_dds_round_trip_with_the_node_process(context, town, tmp_path):
             node_dict = node_dict.setdefault(parent, {})
         node_dict[leaf] = value
     params.write_text(yaml.safe_dump({"register_node": {"ros__parameters": {
-        "submap_size": 0.0, "map_voxel_size": 0.3, "diagnostics_period": 0.2, "recipe": recipe}}}))
+        "submap_size": 0.0, "map_voxel_size": 0.3, "diagnostics_period": 0.2, "recipe": recipe,
+        "extrinsic_source": "static", "max_scan_age": 0.0, "map_cache_dir": ""}}}))
     process = subprocess.Popen(
         [sys.executable, "-m", "cvsd_ros.register_node", "--ros-args",
          "--params-file", str(REPO / "config" / "register_node.yaml"), "--params-file", str(params),

@@ -20,7 +20,6 @@ from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene
 from cvsd_ros.relocalizer import (
     MAX_VARIANCE,
     MapSettings,
-    Prior,
     QueryJob,
     Relocalizer,
     build_map,
@@ -28,6 +27,7 @@ from cvsd_ros.relocalizer import (
     split_into_submaps,
     voxel_downsample,
 )
+from cvsd_ros.tracking import Hint, SearchRegion
 
 # A reduced recipe: the pipeline is the paper's, the sizes are cut so a registration takes about
 # a second on two shared cores. The tests check the node logic, not the recipe's accuracy.
@@ -165,7 +165,11 @@ def test_map_settings_reject_invalid_values():
         MapSettings(0.3, 50.0, 0.0, 0)
 
 
-def test_prior_selects_nearby_tiles_and_falls_back_to_the_nearest():
+def region_at(x: float, y: float, radius: float) -> SearchRegion:
+    return SearchRegion(yaw_transform(x, y, 0.0, 0.0), radius, radius, 360.0, "hint")
+
+
+def test_search_region_selects_nearby_tiles_and_falls_back_to_the_nearest():
     rng = np.random.default_rng(2)
     points = np.c_[rng.uniform(0, 200, (20000, 2)), rng.uniform(0, 5, (20000, 2))].astype(np.float32)
     submaps = split_into_submaps(points, MapSettings(0.0, 50.0, 0.0, 10))
@@ -173,19 +177,25 @@ def test_prior_selects_nearby_tiles_and_falls_back_to_the_nearest():
 
     prepared = SubmapMap("x", len(points), len(points), submaps)
     assert len(prepared.select(None)) == len(submaps) == 16
-    near = prepared.select(Prior(10.0, 10.0, radius=5.0))
+    near = prepared.select(region_at(10.0, 10.0, 5.0))
     assert len(near) == 1 and near[0].bounds[:2] == pytest.approx((0.0, 0.0), abs=0.1)
     # At a tile corner a 5 m radius reaches all four tiles around it.
-    assert len(prepared.select(Prior(100.0, 100.0, radius=5.0))) == 4
+    assert len(prepared.select(region_at(100.0, 100.0, 5.0))) == 4
     # Far off the map: the nearest tile, not nothing.
-    off = prepared.select(Prior(1000.0, 1000.0, radius=5.0))
+    off = prepared.select(region_at(1000.0, 1000.0, 5.0))
     assert len(off) == 1 and off[0].bounds[2:] == pytest.approx((200.0, 200.0), abs=0.1)
 
 
-def test_prior_radius_grows_with_the_hint_covariance():
-    assert Prior.from_pose(1.0, 2.0, None, 20.0).radius == 20.0
-    assert Prior.from_pose(1.0, 2.0, (100.0, 400.0), 20.0).radius == pytest.approx(60.0)  # 3 * 20 m
-    assert Prior.from_pose(1.0, 2.0, (1.0, 1.0), 20.0).radius == 20.0
+def test_hint_radius_grows_with_the_hint_covariance():
+    from cvsd_ros.tracking import SearchPolicy
+
+    policy = SearchPolicy()
+    T = yaw_transform(1.0, 2.0, 0.0, 0.0)
+    assert policy.set_hint(Hint(T, 0.0, math.pi), None, 20.0) == 20.0
+    assert policy.set_hint(Hint(T, 20.0, math.pi), None, 20.0) == pytest.approx(60.0)  # 3 * 20 m
+    assert policy.set_hint(Hint(T, 1.0, math.pi), None, 20.0) == 20.0
+    region = policy.region(None)
+    assert region.radius == 20.0 and region.centre_xy == (1.0, 2.0) and region.reason == "hint"
 
 
 def test_build_map_rejects_maps_without_usable_points(registrator):
@@ -262,8 +272,8 @@ def test_localize_recovers_a_known_pose_with_confidence(town, registrator):
     assert stats.state == "localized" and stats.poses_accepted == 1 and stats.map_submaps == 1
 
 
-def test_submaps_prior_and_gating(registrator):
-    """Two different towns 100 m apart: the query from the second is found in its tile; a prior
+def test_submaps_hint_and_gating(registrator):
+    """Two different towns 100 m apart: the query from the second is found in its tile; a hint
     at the first town restricts the search there and the (wrong) result is not accepted."""
     town_a = make_town_map(seed=3)
     town_b = make_town_map(seed=4, offset=(100.0, 0.0))
@@ -280,17 +290,20 @@ def test_submaps_prior_and_gating(registrator):
     assert loc.accepted and rte < 0.3 and rre < 1.0, (rte, rre, loc.confidence)
     assert prepared.submaps[loc.submap_index].bounds[0] > 60  # the tile over town B
 
-    relocalizer.set_prior(Prior(100.0, 0.0, radius=5.0))
+    relocalizer.set_hint(Hint(yaw_transform(100.0, 0.0, 0.0, 0.0), 0.0, math.pi), None, min_radius=5.0)
     loc = relocalizer.localize(query)
-    assert loc.submaps_searched == 1 and loc.accepted
-    # An accepted pose moves the prior to it.
-    assert (relocalizer.prior.x, relocalizer.prior.y) == pytest.approx(tuple(loc.transform[:2, 3]))
+    assert loc.submaps_searched == 1 and loc.accepted and loc.search.reason == "hint"
+    # An accepted pose anchors the next search on it (no odometry: the fix itself).
+    region = relocalizer.policy.region(None)
+    assert region.reason == "tracking" and region.centre_xy == pytest.approx(tuple(loc.T_map_base[:2, 3]))
 
-    relocalizer.set_prior(Prior(0.0, 0.0, radius=5.0))
+    relocalizer.set_hint(Hint(yaw_transform(0.0, 0.0, 0.0, 0.0), 0.0, math.pi), None, min_radius=5.0)
     loc = relocalizer.localize(query)
     assert loc.submaps_searched == 1 and not loc.accepted
     assert relocalizer.stats().state == "low_confidence" and relocalizer.stats().poses_rejected == 1
-    assert relocalizer.prior == Prior(0.0, 0.0, radius=5.0)  # a rejected pose leaves it alone
+    # A rejected pose leaves the hint where it was (one failure counted).
+    assert relocalizer.policy.region(None).centre_xy == (0.0, 0.0)
+    assert relocalizer.policy.snapshot()["consecutive_failures"] == 1
 
 
 def test_map_descriptors_are_cached_per_map():
