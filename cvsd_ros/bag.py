@@ -20,6 +20,10 @@ QoS used by ``play`` (there is no recorded-QoS override file as in ``ros2 bag pl
 - every other topic: reliable, volatile, keep-last 10 (the rclpy default). A reliable
   publisher matches both reliable and best-effort (sensor-data) subscribers, so this is the
   most compatible choice; it never drops messages a subscriber could take.
+
+DDS: ``cvsd-bag play`` uses the Fast DDS large-data profile (config/fastdds_large_data.xml,
+see cvsd_ros.dds) unless FASTRTPS_DEFAULT_PROFILES_FILE / FASTDDS_DEFAULT_PROFILES_FILE is set;
+a best-effort subscriber in another process gets whole scans only when it uses it too.
 """
 from __future__ import annotations
 
@@ -27,6 +31,7 @@ import argparse
 import csv
 import importlib
 import math
+import os
 import sys
 import threading
 import time
@@ -675,6 +680,12 @@ def _run_play(args) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
+    from cvsd_ros.dds import use_large_data_profile
+
+    try:  # before rclpy.init: Fast DDS reads the profile when the participant is created
+        use_large_data_profile(os.environ)
+    except FileNotFoundError as exc:
+        print(f"cvsd-bag: {exc}; using Fast DDS defaults", file=sys.stderr)
     rclpy.init()
     node = rclpy.create_node("cvsd_bag_player")
     try:

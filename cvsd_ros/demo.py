@@ -16,7 +16,8 @@ most of them on a CPU.
 
 DDS: unless the user has set them, the demo sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a
 ROS_DOMAIN_ID of its own for itself and its children, so the demo never talks to robots on the
-network. (The node itself never sets these.)
+network, and the Fast DDS large-data profile (config/fastdds_large_data.xml, cvsd_ros.dds) for
+both processes. (The node itself never sets these.)
 """
 from __future__ import annotations
 
@@ -58,6 +59,17 @@ def local_dds_environment(environ: dict[str, str]) -> dict[str, str]:
     if "ROS_DOMAIN_ID" not in environ:
         environ["ROS_DOMAIN_ID"] = str(20 + os.getpid() % 80)
     return environ
+
+
+def _large_data_profile(environ: dict[str, str]) -> str:
+    """Use the Fast DDS large-data profile (cvsd_ros.dds) unless the user set one; never fatal."""
+    from cvsd_ros.dds import use_large_data_profile
+
+    try:
+        return use_large_data_profile(environ)
+    except FileNotFoundError as exc:
+        print(f"cvsd-demo: {exc}; using Fast DDS defaults", file=sys.stderr)
+        return "Fast DDS defaults"
 
 
 class DemoListener:
@@ -150,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         print("cvsd-demo: --rate must be > 0", file=sys.stderr)
         return 2
     local_dds_environment(os.environ)  # this process and, through it, the node's
+    profile = _large_data_profile(os.environ)  # both processes: the bag player's clouds are 1-2 MB
 
     from cvsd_ros import bag as bagtool
     from cvsd_ros.register_node import RegisterNodeError, default_params_file
@@ -162,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cvsd-demo: {exc}", file=sys.stderr)
         return 2
     print(f"cvsd-demo: ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']} "
-          f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
+          f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']} "
+          f"Fast DDS profile: {profile}")
     if not bag_path.exists():
         try:
             demo = bagtool.write_demo_bag(bag_path, frames=args.frames, seed=args.seed, progress=False)
