@@ -91,3 +91,161 @@ def test_installed_register_node_runs_from_the_install_alone(install_base, tmp_p
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stdout + result.stderr
     assert "invalid parameter 'min_confidence'" in result.stdout + result.stderr
+
+
+# --- what users run after `colcon build`: ros2 run and ros2 launch, ending with a pose over DDS ---
+# Needs the ros2 command and launch built from ../shared/ros (scripts/bootstrap.sh). The node
+# gets a small simulated town as its map and one query cropped from it, with a fast recipe.
+
+import signal  # noqa: E402
+import time  # noqa: E402
+
+import yaml  # noqa: E402
+
+from conftest import requires_ros2_cli, ros_env, ROS_INSTALL  # noqa: E402
+
+
+def _domain(offset: int) -> int:
+    return 120 + (os.getpid() + 50 + offset) % 100
+
+
+def _fast_params_file(path: Path, node_key: str = "register_node") -> Path:
+    from test_relocalizer import FAST_RECIPE
+
+    recipe: dict = {}
+    for key, value in FAST_RECIPE.items():
+        *parents, leaf = key.split(".")
+        node = recipe
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        node[leaf] = value
+    path.write_text(yaml.safe_dump({node_key: {"ros__parameters": {
+        "submap_size": 0.0, "map_voxel_size": 0.3, "diagnostics_period": 0.2, "recipe": recipe,
+        "extrinsic_source": "static", "max_scan_age": 0.0, "map_cache_dir": ""}}}))
+    return path
+
+
+def _ros2(install_base: Path, domain_id: int) -> tuple[str, dict[str, str]]:
+    env = ros_env(install_base / "cvsd_ros", domain_id=domain_id, PYTHONUNBUFFERED="1")
+    for name in ("PIP_NO_INDEX", "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):
+        env.pop(name, None)
+    return str(ROS_INSTALL / "bin" / "ros2"), env
+
+
+def _pose_over_dds(command: list[str], env: dict[str, str], domain_id: int, pose_topic: str,
+                   map_topic: str, query_topic: str, cwd: Path, on_running=None):
+    """Start `command`, publish the town map and queries, return (pose, T_true, output, rc).
+    The command is stopped as Ctrl-C in a terminal stops it: SIGINT to its process group."""
+    import numpy as np
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    from cvsd_ros.pointcloud2 import array_to_cloud
+    from test_relocalizer import crop_query, make_town_map, yaw_transform
+
+    town = make_town_map()
+    T_true = yaw_transform(-2.0, 1.0, 1.8, -2.4)
+    query = array_to_cloud(crop_query(town, T_true), "velodyne", 7_000_000_000)
+    process = subprocess.Popen(command, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True, start_new_session=True)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    poses: list = []
+    extra = None
+    try:
+        node = rclpy.create_node("colcon_harness", context=context)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        map_pub = node.create_publisher(PointCloud2, map_topic, latched)
+        query_pub = node.create_publisher(PointCloud2, query_topic, 5)
+        node.create_subscription(PoseStamped, pose_topic, poses.append, latched)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        map_pub.publish(array_to_cloud(town, "map"))
+        deadline, next_query = time.monotonic() + 150.0, 0.0
+        while not poses and time.monotonic() < deadline and process.poll() is None:
+            if time.monotonic() > next_query and query_pub.get_subscription_count() > 0:
+                query_pub.publish(query)  # newest wins in the node: resend until a pose comes back
+                next_query = time.monotonic() + 1.0
+            executor.spin_once(timeout_sec=0.1)
+        if on_running is not None and process.poll() is None:
+            extra = on_running(process)
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGINT)
+        try:
+            output = process.communicate(timeout=60)[0]
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            output = process.communicate()[0]
+    assert poses, f"no pose on {pose_topic} (rc {process.returncode})\n{output[-4000:]}"
+    from cvsd_ros.bag import pose_to_matrix
+    from test_relocalizer import pose_errors
+
+    rte, rre = pose_errors(pose_to_matrix(poses[0].pose), T_true)
+    assert rte < 0.3 and rre < 1.0, (rte, rre, output[-2000:])
+    assert poses[0].header.stamp.sec == 7 and poses[0].header.frame_id == "map"
+    return poses[0], output, process.returncode, extra
+
+
+@requires_ros2_cli
+def test_ros2_run_starts_the_installed_node_and_it_answers_with_a_pose(install_base, tmp_path):
+    domain = _domain(1)
+    ros2, env = _ros2(install_base, domain)
+    params = _fast_params_file(tmp_path / "params.yaml")
+    command = [ros2, "run", "cvsd_ros", "register_node", "--ros-args", "--params-file", str(params),
+               "-r", "query_points:=/colcon/velodyne_points", "-r", "map_points:=/colcon/map_points"]
+    _, output, returncode, _ = _pose_over_dds(command, env, domain, "/register_node/pose", "/colcon/map_points",
+                                              "/colcon/velodyne_points", tmp_path)
+    assert returncode == 0, output[-4000:]
+    assert "map ready" in output, output[-4000:]
+
+
+@requires_ros2_cli
+def test_launch_file_is_installed_and_lists_its_arguments(install_base, tmp_path):
+    ros2, env = _ros2(install_base, _domain(2))
+    result = subprocess.run([ros2, "launch", "cvsd_ros", "register_node.launch.py", "--show-args"],
+                            env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    for argument in ("params_file", "namespace", "node_name", "use_sim_time", "autostart", "query_points",
+                     "map_points", "odom", "initialpose", "fastdds_profile"):
+        assert f"'{argument}'" in result.stdout, (argument, result.stdout)
+    share = install_base / "cvsd_ros" / "share" / "cvsd_ros"
+    assert (share / "launch" / "register_node.launch.py").is_file()
+    assert (share / "config" / "fastdds_large_data.xml").is_file()
+
+
+@requires_ros2_cli
+def test_ros2_launch_in_a_namespace_answers_with_a_pose_and_sets_the_large_data_profile(install_base, tmp_path):
+    """Namespace robot1 with a params file keyed `register_node:` (as users write them): the
+    launch file applies it anyway (else the default recipe and TF extrinsics: no pose in time)."""
+    import psutil
+
+    domain = _domain(3)
+    ros2, env = _ros2(install_base, domain)
+    params = _fast_params_file(tmp_path / "params.yaml")
+    command = [ros2, "launch", "cvsd_ros", "register_node.launch.py", f"params_file:={params}",
+               "namespace:=robot1", "query_points:=/robot1/ouster/points", "map_points:=/prior_map"]
+
+    def node_environment(process):
+        for child in psutil.Process(process.pid).children(recursive=True):
+            cmdline = " ".join(child.cmdline())
+            if "register_node" in cmdline and "--ros-args" in cmdline:
+                return cmdline, child.environ()
+        return None
+
+    _, output, returncode, found = _pose_over_dds(command, env, domain, "/robot1/register_node/pose",
+                                                  "/prior_map", "/robot1/ouster/points", tmp_path,
+                                                  on_running=node_environment)
+    assert returncode == 0, output[-4000:]
+    assert found is not None, output[-4000:]
+    cmdline, node_env = found
+    assert "__ns:=/robot1" in cmdline and "__node:=register_node" in cmdline, cmdline
+    profile = str(install_base / "cvsd_ros" / "share" / "cvsd_ros" / "config" / "fastdds_large_data.xml")
+    assert node_env.get("FASTRTPS_DEFAULT_PROFILES_FILE") == profile, node_env.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+    assert node_env.get("FASTDDS_DEFAULT_PROFILES_FILE") == profile
