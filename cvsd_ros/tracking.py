@@ -14,8 +14,9 @@ the submaps near it. The rule, which `SearchPolicy` implements and the tests pin
    farther from the prediction than the gate (``gate_translation`` / ``gate_rotation_deg`` with
    odometry; for a hint its 3-sigma radius and yaw sigma; without odometry after a fix no gate,
    only the region), is a failure. After every ``widen_after`` consecutive
-   failures the radius is multiplied by ``widen_factor``; once it covers the map the anchor is
-   dropped (rule 1).
+   failures the radius is multiplied by ``widen_factor`` and the gate is lifted (the point of
+   widening is to leave a wrong anchor); once it covers the map the anchor is dropped
+   (rule 1).
 4. **A wrong-but-confident fix cannot trap it**: every ``global_check_every`` accepted fixes of a
    track, the next query is searched over the whole map instead. If that search's confident result
    disagrees with the prediction beyond the gate, the fix is withheld (not published) and the
@@ -251,6 +252,9 @@ class SearchPolicy:
                 # Without odometry the prediction is only "near the last fix": the region bounds
                 # the search, but there is no motion to check a result against.
                 gate = (math.inf, 360.0)
+            elif kind == "widened":
+                # Widening exists to leave a wrong anchor: whatever the wider region finds counts.
+                gate = (math.inf, 360.0)
             return SearchRegion(predicted, self._radius, gate[0], gate[1], kind)
 
     def _predict(self, T_odom_base: Optional[np.ndarray]) -> np.ndarray:
@@ -273,10 +277,12 @@ class SearchPolicy:
                     self._drop()                  # two confident answers disagree: start over
                     return "inconsistent"
                 self._anchor_at(T_map_base, T_odom_base)
+                self._fixes_since_check = 0
                 return "accepted"
             if accepted and region.agrees(T_map_base):
                 self._anchor_at(T_map_base, T_odom_base)
-                self._fixes_since_check += 1
+                # A whole-map search is itself the check; fixes from a restricted search count.
+                self._fixes_since_check = 0 if region.is_global else self._fixes_since_check + 1
                 return "accepted"
             verdict = "inconsistent" if accepted else "rejected"
             if self._anchor is not None:

@@ -416,3 +416,173 @@ def test_on_demand_mode_registers_only_requested_queries():
         relocalizer.mode = "sometimes"
     with pytest.raises(ValueError, match=r"min_confidence must be in \[0, 1\]"):
         relocalizer.min_confidence = 1.5
+
+
+# ----------------------------------------------------------------------------- frames, search, staleness
+
+
+def test_base_frame_pose_and_map_to_odom_follow_the_extrinsic_and_odometry(town, registrator):
+    """The query is in the sensor frame; the sensor sits 1.2 m ahead of and 1.6 m above base_link,
+    yawed 10 deg. Expected: T_map_base = T_map_sensor * T_base_sensor^-1 and
+    T_map_odom = T_map_base * T_odom_base^-1, both computed here from the known poses."""
+    T_base_sensor = yaw_transform(1.2, 0.0, 1.6, math.radians(10.0))
+    T_odom_base = yaw_transform(7.0, -3.0, 0.0, 0.5)
+
+    def resolve(job: QueryJob) -> QueryJob:
+        job.T_base_sensor, job.T_odom_base = T_base_sensor, T_odom_base
+        return job
+
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5, resolve_frames=resolve)
+    relocalizer.load_map(town)
+    T_map_sensor = yaw_transform(3.0, -2.0, 1.8, 2.2)
+    loc = relocalizer.localize(crop_query(town, T_map_sensor))
+    T_map_base = T_map_sensor @ np.linalg.inv(T_base_sensor)
+    assert loc.accepted
+    rte, rre = pose_errors(loc.T_map_base, T_map_base)
+    assert rte < 0.3 and rre < 1.0, (rte, rre)
+    rte, rre = pose_errors(loc.T_map_odom, T_map_base @ np.linalg.inv(T_odom_base))
+    assert rte < 0.5 and rre < 1.0, (rte, rre)
+    assert np.allclose(loc.T_map_base, loc.transform @ np.linalg.inv(T_base_sensor))
+    assert loc.candidates[0].T_map_base is loc.T_map_base and loc.candidates[0].agrees
+
+
+def test_covariance_moves_rigidly_from_sensor_to_base():
+    """Sampled check: draw sensor pose errors from the sensor covariance, move each to the base
+    through the rigid lever arm, compare the spread with covariance_at_base."""
+    from cvsd_ros.relocalizer import covariance_at_base
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(6, 6)) * 0.05
+    cov_sensor = A @ A.T + np.diag([1e-3] * 3 + [1e-4] * 3)
+    T_map_sensor = yaw_transform(10.0, 5.0, 2.0, 0.7)
+    T_base_sensor = yaw_transform(1.5, -0.4, 1.8, 0.2)
+    T_map_base = T_map_sensor @ np.linalg.inv(T_base_sensor)
+    errors = []
+    for sample in rng.multivariate_normal(np.zeros(6), cov_sensor, 20000):
+        # Perturbation of the sensor pose: rotation about the sensor (map axes), then translation.
+        R = Rotation.from_rotvec(sample[3:]).as_matrix()
+        T = np.eye(4)
+        T[:3, :3] = R @ T_map_sensor[:3, :3]
+        T[:3, 3] = T_map_sensor[:3, 3] + sample[:3]
+        base = T @ np.linalg.inv(T_base_sensor)
+        errors.append(np.r_[base[:3, 3] - T_map_base[:3, 3], sample[3:]])
+    empirical = np.cov(np.array(errors).T)
+    predicted = covariance_at_base(cov_sensor, T_map_sensor, T_map_base)
+    scale = np.sqrt(np.outer(np.diag(empirical), np.diag(empirical)))
+    assert np.abs((predicted - empirical) / scale).max() < 0.05
+
+
+def test_covariance_floor_adds_its_variances():
+    from cvsd_ros.relocalizer import CovarianceFloor
+
+    rng = np.random.default_rng(6)
+    source = rng.uniform(-20, 20, (80, 3))
+    target = source + rng.normal(0, 0.05, source.shape)
+    plain = pose_covariance(source, target, np.eye(4))
+    floored = pose_covariance(source, target, np.eye(4), floor=CovarianceFloor(0.1, math.radians(1.0)))
+    assert np.allclose(np.diag(floored - plain), [0.01] * 3 + [math.radians(1.0) ** 2] * 3)
+    with pytest.raises(ValueError, match="floor"):
+        CovarianceFloor(-0.1, 0.0)
+
+
+def test_a_wrong_hint_widens_until_the_robot_is_found(registrator):
+    """Town A at x 0, town B at x 100 (two 50 m tiles apart). The robot is in town B but the hint
+    says town A: searches there fail, the radius widens (widen_after 1, factor 3) and the third
+    query finds it in town B."""
+    from cvsd_ros.tracking import SearchSettings
+
+    town_a = make_town_map(seed=3)
+    town_b = make_town_map(seed=4, offset=(100.0, 0.0))
+    settings = MapSettings(voxel_size=0.3, submap_size=50.0, submap_overlap=0.0, min_submap_points=200)
+    relocalizer = Relocalizer(registrator, settings, min_confidence=0.9,
+                              search=SearchSettings(widen_after=1, widen_factor=3.0))
+    prepared = relocalizer.load_map(np.vstack([town_a, town_b]))
+    T_true = yaw_transform(98.0, 3.0, 1.8, -0.7)
+    query = crop_query(town_b, T_true)
+    relocalizer.set_hint(Hint(yaw_transform(-5.0, 0.0, 0.0, 0.0), 0.0, math.pi), None, min_radius=10.0)
+    outcomes = []
+    for _ in range(4):
+        loc = relocalizer.localize(query)
+        outcomes.append((loc.search.reason, loc.search.radius, loc.submaps_searched, loc.verdict))
+        if loc.accepted:
+            break
+    # 10 m around (-5, 0): town A's tiles only -> 30 m -> 90 m reaches town B's tile.
+    assert [o[0] for o in outcomes] == ["hint", "widened", "widened"]
+    assert [o[1] for o in outcomes] == [10.0, 30.0, 90.0]
+    assert outcomes[0][2] < len(prepared.submaps) and outcomes[-1][3] == "accepted"
+    rte, rre = pose_errors(loc.T_map_base, T_true)
+    assert rte < 0.3 and rre < 1.0
+
+
+def test_stale_queries_are_dropped_and_counted(town, registrator):
+    now = {"ns": 100 * 1_000_000_000}
+    results = []
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5, max_scan_age=1.0,
+                              now_ns=lambda: now["ns"], on_localization=results.append)
+    relocalizer.load_map(town)
+    query = crop_query(town, yaw_transform(1.0, 0.0, 1.8, 0.2))
+    assert relocalizer.submit_query(QueryJob(query, stamp=95 * 1_000_000_000)) == "stale"
+    assert relocalizer.submit_query(QueryJob(query, stamp=0)) == "queued"           # unstamped: age unknown
+    relocalizer.start()
+    try:
+        assert relocalizer.wait_idle(60)
+        # A fresh query that turns stale while it waits in the slot is dropped when its turn comes.
+        relocalizer.submit_query(QueryJob(query, stamp=int(99.5 * 1_000_000_000)))
+        assert relocalizer.wait_idle(60)
+        relocalizer.registrator = CountingRegistrator(**FAST_RECIPE)
+        relocalizer.registrator.gate.clear()
+        relocalizer.submit_query(QueryJob(query, stamp=int(100.2 * 1e9)))
+        assert relocalizer.registrator.started.acquire(timeout=30)  # held inside register
+        relocalizer.submit_query(QueryJob(query, stamp=int(100.3 * 1e9)))  # waits in the slot
+        now["ns"] = int(102 * 1e9)                                       # ... and ages past 1 s
+        relocalizer.registrator.gate.set()
+        assert relocalizer.wait_idle(60)
+    finally:
+        relocalizer.stop()
+    stats = relocalizer.stats()
+    assert stats.queries_stale == 2 and "max_scan_age" in stats.last_error
+    assert [r.job.stamp for r in results] == [0, int(99.5 * 1e9), int(100.2 * 1e9)]
+
+
+def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town):
+    """The map worker is held inside describing map B; a query meanwhile is answered against A."""
+    class SlowMapRegistrator(Registrator):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.hold = threading.Event()
+            self.holding = threading.Event()
+
+        def describe(self, points):
+            if threading.current_thread().name == "relocalizer-map" and self.hold.is_set():
+                self.holding.set()
+                assert self.hold_release.wait(60)
+            return super().describe(points)
+
+    registrator = SlowMapRegistrator(**FAST_RECIPE)
+    registrator.hold_release = threading.Event()
+    results, maps = [], []
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5,
+                              on_localization=results.append, on_map=maps.append)
+    relocalizer.load_map(town)
+    map_a = relocalizer.map
+    relocalizer.start()
+    try:
+        registrator.hold.set()
+        relocalizer.submit_map(make_town_map(seed=8), "B")
+        assert registrator.holding.wait(30)
+        assert relocalizer.stats().map_describing
+        T = yaw_transform(-2.0, 1.0, 1.8, 0.9)
+        relocalizer.submit_query(QueryJob(crop_query(town, T), stamp=1))
+        deadline = time.monotonic() + 60
+        while not results and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert results and relocalizer.map is map_a          # answered while B was being described
+        rte, rre = pose_errors(results[0].transform, T)
+        assert results[0].accepted and rte < 0.3 and rre < 1.0
+        registrator.hold_release.set()
+        assert relocalizer.wait_idle(60)
+    finally:
+        relocalizer.stop()
+    assert len(maps) == 1 and relocalizer.map is maps[0] and relocalizer.map is not map_a
+    assert not relocalizer.stats().map_describing
