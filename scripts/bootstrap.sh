@@ -25,16 +25,19 @@ fi
 
 # --- ROS 2 Jazzy packages no wheel provides (tf2_ros, the `ros2` command, launch) ---
 # Built from ../shared/ros into .ros/ (ignored), exactly per ../shared/ros/README.md. Skipped
-# when the stamp (hash of those sources, the requirements and this recipe) matches; without
+# when the stamp below matches (a second run takes under a second); without
 # ../shared/ros the node runs without TF features and tests that need tf2_ros skip.
-ROS_SRC=../shared/ros
+ROS_SRC=${CVSD_ROS_SOURCES:-../shared/ros}   # the variable only to try the skip
 ROS_RECIPE="merge-install rpath-origin v1"  # bump to force a rebuild
 if [ ! -d "$ROS_SRC" ]; then
   echo "bootstrap: $ROS_SRC not found: tf2_ros, ros2 and launch not built (the node runs without TF features)"
 else
   ros_stamp=.ros/install/.sources.sha
+  # Keyed on what the build uses: the sources, the pins of the ROS wheels, build tools and numpy
+  # (its include path), the Python version and this checkout's path (scripts' shebangs).
   ros_want=$( { (cd "$ROS_SRC" && find . -type f -print0 | LC_ALL=C sort -z | xargs -0 sha256sum);
-               cat requirements.txt requirements-dev.txt; echo "$ROS_RECIPE $(pwd)"; } | sha256sum | cut -d' ' -f1)
+               grep -hiE '^(ros-|colcon-|setuptools|osrf-pycommon|psutil|numpy|catkin|empy|lark)' requirements.txt requirements-dev.txt;
+               .venv/bin/python -V; echo "$ROS_RECIPE $(pwd)"; } | sha256sum | cut -d' ' -f1)
   if [ "$(cat "$ros_stamp" 2>/dev/null)" != "$ros_want" ]; then
     venv=$(pwd)/.venv
     # The wheels' CMake exports name the include paths of the machine that built them
@@ -45,7 +48,7 @@ else
       -e "s#/opt/python/cp[0-9]+-cp[0-9]+/lib/python[0-9.]+/site-packages/numpy/_core/include#${np_inc}#g" \
       -e "s#/opt/python/cp[0-9]+-cp[0-9]+/include/python[0-9.]+#${py_inc}#g"
     rm -rf .ros/build .ros/install; mkdir -p .ros
-    echo "bootstrap: building $ROS_SRC into .ros/install (about 2-4 min, once)"
+    echo "bootstrap: building $ROS_SRC into .ros/install (about 3-5 min on 2 cores, once)"
     start=$(date +%s)
     # RPATH: libraries find each other inside the install from lib/ and lib/pythonX.Y/site-packages/PKG/,
     # so importing tf2_py needs no LD_LIBRARY_PATH set at process start.
