@@ -633,6 +633,7 @@ class RegisterNode(LifecycleNode):
     def _teardown(self) -> None:
         if self.relocalizer is not None:
             self.relocalizer.stop()
+            self.relocalizer = None
         for name in ("pose_pub", "pose_cov_pub", "confidence_pub", "attempts_pub", "candidates_pub",
                      "initialpose_out_pub"):
             publisher = getattr(self, name, None)
