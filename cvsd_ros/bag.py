@@ -546,6 +546,8 @@ def play_bag(
     ack_timeout: float = 5.0,
     stop_event: threading.Event | None = None,
     progress: bool = True,
+    clock: bool = False,
+    clock_rate_hz: float = 40.0,
 ) -> int:
     """Publish a bag through `node` with the recorded timing divided by `rate`.
 
@@ -555,6 +557,10 @@ def play_bag(
     starts as soon as every publisher has a subscriber, or after that many seconds. `loop`
     repeats until `stop_event` is set. Before returning, waits up to `ack_timeout` seconds for
     matched subscribers to acknowledge everything. Returns the number of messages published.
+
+    With `clock`, /clock (rosgraph_msgs/Clock) carries the bag's recorded time as it plays, at
+    `clock_rate_hz` and before every message, like `ros2 bag play --clock`: nodes started with
+    use_sim_time then age and stamp by the bag (register_node's max_scan_age included).
     """
     if not rate > 0 or not math.isfinite(rate):
         raise BagError(f"rate must be a positive number, got {rate}")
@@ -584,16 +590,22 @@ def play_bag(
         if delay > 0:
             stop_event.wait(delay)
 
+        bag_clock = _BagClock(node, rate, clock_rate_hz) if clock else None
         published = 0
         bar = tqdm(total=total if not loop else None, desc="play", unit="msg", disable=not progress)
         try:
             while not stop_event.is_set():
                 start_wall, first_stamp = time.monotonic(), None
                 for connection, timestamp, raw in reader.messages(connections):
-                    first_stamp = timestamp if first_stamp is None else first_stamp
+                    if first_stamp is None:
+                        first_stamp = timestamp
+                        if bag_clock is not None:
+                            bag_clock.start(first_stamp, start_wall)
                     wait = start_wall + (timestamp - first_stamp) / 1e9 / rate - time.monotonic()
                     if wait > 0 and stop_event.wait(wait):
                         break
+                    if bag_clock is not None:
+                        bag_clock.publish(timestamp)
                     publishers[connection.topic].publish(bytes(raw))
                     published += 1
                     bar.update(1)
@@ -601,6 +613,8 @@ def play_bag(
                     break
         finally:
             bar.close()
+            if bag_clock is not None:
+                bag_clock.stop()
         # Reliable delivery is only complete once subscribers acknowledged; a caller that
         # exits right after playback (the CLI) would otherwise lose the last messages.
         from rclpy.duration import Duration
@@ -610,6 +624,52 @@ def play_bag(
         return published
     finally:
         reader.close()
+
+
+class _BagClock:
+    """/clock during playback: the recorded time the bag has reached, published from a thread at
+    a fixed rate (and by the player before each message, so no message is ahead of the clock)."""
+
+    def __init__(self, node, rate: float, rate_hz: float):
+        from rclpy.qos import QoSProfile
+        from rosgraph_msgs.msg import Clock
+
+        if not rate_hz > 0:
+            raise BagError(f"clock rate must be positive, got {rate_hz}")
+        self._msg = Clock
+        self._pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+        self._rate, self._period = rate, 1.0 / rate_hz
+        self._lock = threading.Lock()
+        self._origin: tuple[int, float] | None = None
+        self._last = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bag-clock", daemon=True)
+
+    def start(self, first_stamp: int, start_wall: float) -> None:
+        with self._lock:
+            self._origin = (first_stamp, start_wall)
+        if not self._thread.is_alive():
+            self._thread.start()
+
+    def publish(self, stamp_ns: int) -> None:
+        with self._lock:
+            if stamp_ns < self._last and self._origin is not None and stamp_ns >= self._origin[0]:
+                return  # never step back within one pass (a loop restarts the origin)
+            self._last = stamp_ns
+        msg = self._msg()
+        msg.clock.sec, msg.clock.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        self._pub.publish(msg)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period):
+            with self._lock:
+                first_stamp, start_wall = self._origin
+            self.publish(first_stamp + int((time.monotonic() - start_wall) * self._rate * 1e9))
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -648,6 +708,8 @@ def _build_parser() -> argparse.ArgumentParser:
                       help="seconds to wait before the first message, for discovery (default 1)")
     play.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
                       help="start as soon as every topic has a subscriber, waiting at most this long")
+    play.add_argument("--clock", action="store_true",
+                      help="publish the bag's time on /clock (run nodes with use_sim_time:=true)")
 
     reg = sub.add_parser("register", help="register every query cloud of a bag against a map")
     reg.add_argument("bag")
@@ -691,7 +753,7 @@ def _run_play(args) -> int:
     try:
         count = play_bag(args.bag, node, rate=args.rate, topics=args.topics, loop=args.loop,
                          latched_topics=args.latched_topics, remap=dict(args.remap), delay=args.delay,
-                         wait_for_subscribers=args.wait_for_subscribers)
+                         wait_for_subscribers=args.wait_for_subscribers, clock=args.clock)
         print(f"published {count} messages from {args.bag}")
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

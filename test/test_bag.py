@@ -339,6 +339,40 @@ def test_play_publishes_every_message_with_recorded_timing(demo_mcap, ros_contex
     listener.destroy_node()
 
 
+def test_play_clock_carries_the_recorded_time(demo_mcap, ros_context):
+    """--clock: /clock runs through the bag's recorded timestamps, never backwards, ending at the
+    last message's time (what use_sim_time nodes then see as "now")."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+
+    prefix = f"/k{uuid.uuid4().hex[:8]}"
+    player = rclpy.create_node("bag_clock_player", context=ros_context)
+    listener = rclpy.create_node("bag_clock_listener", context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(listener)
+    clocks = []
+    listener.create_subscription(Clock, "/clock", lambda m: clocks.append(m.clock.sec * 10**9 + m.clock.nanosec), 100)
+    collector = Collector(listener, prefix)
+    remap = {t: prefix + t for t in (MAP_TOPIC, QUERY_TOPIC, GT_TOPIC)}
+    thread = threading.Thread(target=lambda: play_bag(demo_mcap.path, player, rate=2.0, remap=remap,
+                                                      wait_for_subscribers=10.0, progress=False, clock=True))
+    thread.start()
+    frames = len(demo_mcap.query_points)
+    spin_until(executor, lambda: collector.counts()[QUERY_TOPIC] == frames, timeout=30.0)
+    thread.join(timeout=30.0)
+    spin_until(executor, lambda: False, timeout=0.3)
+    first_ns, last_ns = demo_mcap.query_stamps_ns[0] - 100_000_000, demo_mcap.query_stamps_ns[-1]
+    assert len(clocks) > frames                         # the thread ticks between messages too
+    assert all(b >= a for a, b in zip(clocks, clocks[1:]))
+    assert first_ns <= clocks[0] <= first_ns + 200_000_000
+    assert last_ns in clocks                            # sent with the last message
+    assert last_ns <= clocks[-1] <= last_ns + 100_000_000  # then at most one more tick
+    executor.shutdown()
+    player.destroy_node()
+    listener.destroy_node()
+
+
 def test_play_loop_repeats_until_stopped(demo_sqlite, ros_context):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
