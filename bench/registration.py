@@ -79,10 +79,18 @@ METHOD_LABELS = {
     "open3d": "Open3D FPFH + RANSAC",
     "kiss": "KISS-Matcher 1.0.2",
 }
-VARIANTS = ("full", "sparse", "dropout")
-GROUPS = ("precise", "loose")
+VARIANTS = ("full", "sparse", "dropout", "q_beam4", "q_beam8", "q_rand25", "q_rand10")
+#: Cross-density variants (issue 13): only the query (source) is thinned, the target keeps its
+#: full density, as for a cheap LiDAR in a map made by a survey sensor.
+CROSS_VARIANTS = {"q_beam4": ("beam", 4), "q_beam8": ("beam", 8),
+                  "q_rand25": ("random", 0.25), "q_rand10": ("random", 0.10)}
+#: q_beam8 only where 1 beam in 8 still leaves >= 8 beams (64- and 128-beam sensors): 1 in 8
+#: of a 32-beam scan is a 4-beam cloud, which no relocalization LiDAR is.
+MIN_THINNED_BEAMS = 8
+GROUPS = ("precise", "self", "loose")
 GROUP_TITLES = {
     "precise": "Precise references (KITTI 00 ICP-refined, AV2 GT, Ouster OS-1-128, small_gicp)",
+    "self": "Self pairs (a scan against itself under the offset: exact reference)",
     "loose": "Loose references (Hesai PandarQT -> Pandar64, Livox MID-100): approximate",
 }
 LOOSE_PREFIXES = ("pjlab_", "mlcc_")
@@ -113,6 +121,20 @@ NEGATIVE_PAIRS = (
     ("ouster/OS-1-128_v2.3.0_1024x10_lb_n3_scan1.npy", "hesai_pandar/p64.pcd"),
     ("ouster/OS-0-128-U1_v2.3.0_1024x10_scan1.npy", "kitti_odometry_00/velodyne/000005.bin"),
     ("gicp_pair/source.ply", "av2_sample/315966265360032000.feather.npy"),
+)
+
+# Self pairs (group "self", --self-pairs): one scan of each spinning sensor against itself, so the
+# reference (the offset alone) is exact, also for scans that belong to no reference pair.
+SELF_SCANS = (
+    "kitti_odometry_00/velodyne/000000.bin",
+    "kitti_object/training/velodyne/000000.bin",
+    "av2_sample/315966265259836000.feather.npy",
+    "ouster/OS-1-128_v2.3.0_1024x10_lb_n3_scan1.npy",
+    "ouster/OS-0-128-U1_v2.3.0_1024x10_scan1.npy",
+    "ouster/OS-2-128-U1_v2.3.0_1024x10_scan1.npy",
+    "gicp_pair/target.ply",
+    "nuscenes_sample/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin",
+    "hesai_pandar/p64.pcd",
 )
 
 QUICK_PAIRS = ("kitti00_0_3", "ouster_os1_128_lb_n3_scan1_scan3", "small_gicp_source_to_target",
@@ -161,11 +183,28 @@ def has_beams(data: Path, *paths: Path) -> bool:
     return all(sensor_of(data, path)[0] is not None for path in paths)
 
 
+def variant_applies(data: Path, variant: str, group: str, src: Path, tgt: Path) -> bool:
+    """Whether a case of `variant` exists for this pair: `sparse` needs beams on both clouds;
+    the cross-density variants thin the query only, on trustworthy references only (precise
+    and self groups), the beam ones on a spinning query with enough beams left."""
+    if variant == "sparse":
+        return has_beams(data, src, tgt)
+    if variant in CROSS_VARIANTS:
+        if group not in ("precise", "self"):
+            return False
+        kind, amount = CROSS_VARIANTS[variant]
+        if kind == "beam":
+            beams = sensor_of(data, src)[0]
+            return beams is not None and beams // amount >= MIN_THINNED_BEAMS
+    return True
+
+
 def build_cases(data: Path, offsets_per_pair: int, variants, seed: int, quick: bool,
-                negatives: bool, first_offset: int = 0) -> list[Case]:
+                negatives: bool, first_offset: int = 0, self_pairs: bool = False) -> list[Case]:
     """Positive cases: each reference pair under offsets first_offset .. first_offset +
     offsets_per_pair - 1 (offset k of a pair is the same in every run, so a run with
-    first_offset = 2 uses offsets no run with the default 0 / 2 ever saw)."""
+    first_offset = 2 uses offsets no run with the default 0 / 2 ever saw). With `self_pairs`,
+    also each scan of SELF_SCANS against itself (group "self", reference = identity)."""
     pairs = load_reference_pairs(data)
     kitti = {(p.target_frame, p.source_frame): p for p in
              load_kitti_pairs(data / "kitti_odometry_00" / "pairs_velodyne_frame.txt")
@@ -186,10 +225,22 @@ def build_cases(data: Path, offsets_per_pair: int, variants, seed: int, quick: b
         for k_off in range(first_offset, first_offset + offsets_per_pair):
             offset = random_yaw_offset(np.random.default_rng([seed, _key(pair.name), k_off]))
             for variant in variants:
-                if variant == "sparse" and not has_beams(data, src, tgt):
+                if not variant_applies(data, variant, group, src, tgt):
                     continue
                 cases.append(Case(f"{pair.name}/o{k_off}/{variant}", group, variant, pair.name,
                                   k_off, src, tgt, T_ref, offset))
+    for rel_path in SELF_SCANS if self_pairs and not quick else ():
+        path = data / rel_path
+        if not path.is_file():
+            continue
+        name = f"self:{Path(rel_path).parts[0]}/{path.name.split('.')[0][:24]}"
+        for k_off in range(first_offset, first_offset + offsets_per_pair):
+            offset = random_yaw_offset(np.random.default_rng([seed, _key(name), k_off]))
+            for variant in variants:
+                if variant == "full" or not variant_applies(data, variant, "self", path, path):
+                    continue  # a full-density scan against itself is no registration problem
+                cases.append(Case(f"{name}/o{k_off}/{variant}", "self", variant, name, k_off,
+                                  path, path, np.eye(4), offset))
     if negatives:
         chosen = NEGATIVE_PAIRS[:2] if quick else NEGATIVE_PAIRS
         for src_rel, tgt_rel in chosen:
@@ -199,7 +250,7 @@ def build_cases(data: Path, offsets_per_pair: int, variants, seed: int, quick: b
             name = f"negative:{Path(src_rel).parts[0]}-vs-{Path(tgt_rel).parts[0]}"
             offset = random_yaw_offset(np.random.default_rng([seed, _key(name), 0]))
             for variant in variants:
-                if variant == "sparse" and not has_beams(data, src, tgt):
+                if not variant_applies(data, variant, "precise", src, tgt):
                     continue
                 cases.append(Case(f"{name}/o0/{variant}", "negative", variant, name, 0, src, tgt, None, offset))
     return cases
@@ -218,11 +269,11 @@ class Clouds:
             self._raw[path] = read_points(path)
         return self._raw[path]
 
-    def sparse(self, path: Path) -> np.ndarray:
-        if path not in self._sparse:
+    def sparse(self, path: Path, every: int = SPARSE_EVERY) -> np.ndarray:
+        if (path, every) not in self._sparse:
             beams, origin = sensor_of(self.data, path)
-            self._sparse[path] = keep_every_nth_beam(self.raw(path), SPARSE_EVERY, beams, origin=origin)
-        return self._sparse[path]
+            self._sparse[(path, every)] = keep_every_nth_beam(self.raw(path), every, beams, origin=origin)
+        return self._sparse[(path, every)]
 
     def pair(self, case: Case) -> tuple[np.ndarray, np.ndarray]:
         """(source moved by the case offset, target), both in the variant's form."""
@@ -235,6 +286,15 @@ class Clouds:
             elif case.variant == "dropout":
                 rng = np.random.default_rng([self.seed, _key(case.pair), case.offset_index, _key(role)])
                 points = random_point_dropout(self.raw(path), DROP_RATIO, rng)
+            elif case.variant in CROSS_VARIANTS:
+                kind, amount = CROSS_VARIANTS[case.variant]
+                if role == "tgt":
+                    points = self.raw(path)       # the map keeps its full density
+                elif kind == "beam":
+                    points = self.sparse(path, amount)
+                else:
+                    rng = np.random.default_rng([self.seed, _key(case.pair), case.offset_index, _key(role)])
+                    points = random_point_dropout(self.raw(path), 1.0 - amount, rng)
             else:
                 raise ValueError(f"unknown variant {case.variant!r}")
             clouds.append(points)
@@ -278,7 +338,7 @@ class Ours(LibraryMethod):
     def diagnose(self, source, target, T_gt, T_est) -> dict:
         """Post-hoc (untimed) stage attribution of a failure: how many of the top-K
         correspondences are consistent with the reference pose vs with the estimate."""
-        src, tgt = self.reg.describe(source), self.reg.describe(target)
+        src, tgt = self.reg.describe(source), self.reg.matching_target(self.reg.describe(target))
         corr = self.reg.match(src, tgt)
         ps = src.points[corr.source_index].double().numpy()
         pt = tgt.points[corr.target_index].double().numpy()

@@ -15,11 +15,23 @@ matching:
   num_superpoints: 2048   # M_inf, farthest point sampling per cloud
   top_k: 512              # K_inf, correspondences kept by score s = ReLU(C) * w
   mutual: true            # mutual nearest neighbours in descriptor space
+  # superpoints: source superpoints against target superpoints (the paper) | dense: against every
+  # dense target point (voxel points of the fpfh backend), for a sparse query in a dense map
+  target_points: superpoints
 
 ransac:
   num_hypotheses: 20000   # N_r, 3-point hypotheses scored in one vectorised pass
   inlier_threshold: 1.5   # delta_r [m]
   chunk_size: 4096        # hypotheses scored per batch (bounds memory, not results)
+
+coarse:
+  # Not in the paper. ransac: the paper's 3-point RANSAC above | consistency: the pairwise
+  # consistency graph of cvsd_model/coarse.py (seeds by second-order compatibility, one fit per
+  # seed's consensus set, scored like RANSAC hypotheses at delta_r); the other keys are its own.
+  estimator: ransac
+  compatibility_threshold: 1.0   # [m] two pairs are compatible when their lengths differ by less
+  num_seeds: 100                 # consensus sets fitted (the correspondences with most support)
+  neighbours: 40                 # partners per seed in its consensus set
 
 lgr:
   iterations: 50          # N_lgr
@@ -39,6 +51,21 @@ verification:
   distinct_rotation_deg: 3.0   # [deg]
   overlap_cell: 0.3            # [m] about the dense points' spacing (fpfh.voxel_size)
 
+fine:
+  # Not in the paper (no post-hoc ICP). enabled: ICP of the source's dense points against the
+  # target's after LGR (small_gicp, cvsd_model/fine.py); kept only if it does not lower the fitness
+  # (share of source points within inlier_distance of the target), and the fitness multiplies the
+  # confidence by sigmoid((fitness - fitness_midpoint) / fitness_scale).
+  enabled: false
+  method: PLANE_ICP                 # PLANE_ICP | GICP | ICP (small_gicp registration types)
+  max_correspondence_distance: 1.0  # [m]
+  max_iterations: 30
+  num_neighbors: 10                 # neighbours for target normals / covariances
+  inlier_distance: 0.5              # [m] fitness radius
+  num_threads: 2
+  fitness_midpoint: 0.3
+  fitness_scale: 0.05
+
 confidence:
   # confidence = sigmoid((n_inliers - inlier_midpoint) / inlier_scale) where n_inliers counts the
   # dense correspondences within delta_lgr after LGR. Measured by bench/registration.py (real
@@ -54,6 +81,9 @@ fpfh:
   feature_radius: 2.5     # [m]
   feature_max_nn: 100
   max_range: 0.0          # [m] drop points farther than this from the sensor; 0 keeps all
+  # torch: voxel means and FPS of cvsd_model/sampling.py (the paper recipe's runs) | open3d: Open3D's
+  # C++ voxel_down_sample and farthest_point_down_sample (the same FPS rule, 3-4x faster)
+  implementation: torch
 
 cvsd:
   checkpoint: ""          # directory (or .safetensors) written by cvsd-model; required by the cvsd backend

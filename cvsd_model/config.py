@@ -28,6 +28,15 @@ class ConfigError(ValueError):
 INTENSITY_RULE_CHOICES = ("checkpoint", "auto", "scale", "zero")
 #: cvsd.precision (see cvsd_model.descriptors.cvsd.resolve_precision).
 PRECISION_CHOICES = ("auto", "float32", "bfloat16")
+#: matching.target_points: match the source superpoints against the target's superpoints (the
+#: paper) or against every dense target point (the relocalization recipe).
+TARGET_POINTS_CHOICES = ("superpoints", "dense")
+#: coarse.estimator: the paper's 3-point RANSAC or the consistency graph (cvsd_model.coarse).
+ESTIMATOR_CHOICES = ("ransac", "consistency")
+#: fine.method: small_gicp registration types used by the fine stage (cvsd_model.fine).
+FINE_METHOD_CHOICES = ("PLANE_ICP", "GICP", "ICP")
+#: fpfh.implementation: voxel means and FPS of cvsd_model.sampling (torch) or Open3D's C++ ones.
+FPFH_IMPLEMENTATION_CHOICES = ("torch", "open3d")
 
 
 @dataclass(frozen=True)
@@ -35,6 +44,7 @@ class MatchingConfig:
     num_superpoints: int
     top_k: int
     mutual: bool
+    target_points: str
 
 
 @dataclass(frozen=True)
@@ -42,6 +52,27 @@ class RansacConfig:
     num_hypotheses: int
     inlier_threshold: float
     chunk_size: int
+
+
+@dataclass(frozen=True)
+class CoarseConfig:
+    estimator: str
+    compatibility_threshold: float
+    num_seeds: int
+    neighbours: int
+
+
+@dataclass(frozen=True)
+class FineConfig:
+    enabled: bool
+    method: str
+    max_correspondence_distance: float
+    max_iterations: int
+    num_neighbors: int
+    inlier_distance: float
+    num_threads: int
+    fitness_midpoint: float
+    fitness_scale: float
 
 
 @dataclass(frozen=True)
@@ -73,6 +104,7 @@ class FpfhConfig:
     feature_radius: float
     feature_max_nn: int
     max_range: float
+    implementation: str
 
 
 @dataclass(frozen=True)
@@ -92,8 +124,10 @@ class RegistrationConfig:
     min_points: int
     matching: MatchingConfig
     ransac: RansacConfig
+    coarse: CoarseConfig
     lgr: LgrConfig
     verification: VerificationConfig
+    fine: FineConfig
     confidence: ConfidenceConfig
     fpfh: FpfhConfig
     cvsd: CvsdConfig
@@ -111,6 +145,23 @@ class RegistrationConfig:
             (self.ransac.num_hypotheses >= 1, "ransac.num_hypotheses must be >= 1"),
             (self.ransac.inlier_threshold > 0, "ransac.inlier_threshold must be > 0"),
             (self.ransac.chunk_size >= 1, "ransac.chunk_size must be >= 1"),
+            (self.matching.target_points in TARGET_POINTS_CHOICES,
+             f"matching.target_points must be one of {', '.join(TARGET_POINTS_CHOICES)}, got {self.matching.target_points!r}"),
+            (self.coarse.estimator in ESTIMATOR_CHOICES,
+             f"coarse.estimator must be one of {', '.join(ESTIMATOR_CHOICES)}, got {self.coarse.estimator!r}"),
+            (self.coarse.compatibility_threshold > 0, "coarse.compatibility_threshold must be > 0"),
+            (self.coarse.num_seeds >= 1, "coarse.num_seeds must be >= 1"),
+            (self.coarse.neighbours >= 2, "coarse.neighbours must be >= 2"),
+            (self.fine.method in FINE_METHOD_CHOICES,
+             f"fine.method must be one of {', '.join(FINE_METHOD_CHOICES)}, got {self.fine.method!r}"),
+            (self.fine.max_correspondence_distance > 0, "fine.max_correspondence_distance must be > 0"),
+            (self.fine.max_iterations >= 1, "fine.max_iterations must be >= 1"),
+            (self.fine.num_neighbors >= 3, "fine.num_neighbors must be >= 3"),
+            (self.fine.inlier_distance > 0, "fine.inlier_distance must be > 0"),
+            (self.fine.num_threads >= 1, "fine.num_threads must be >= 1"),
+            (self.fine.fitness_scale > 0, "fine.fitness_scale must be > 0"),
+            (self.fpfh.implementation in FPFH_IMPLEMENTATION_CHOICES,
+             f"fpfh.implementation must be one of {', '.join(FPFH_IMPLEMENTATION_CHOICES)}, got {self.fpfh.implementation!r}"),
             (self.lgr.iterations >= 0, "lgr.iterations must be >= 0"),
             (self.lgr.inlier_threshold > 0, "lgr.inlier_threshold must be > 0"),
             (self.lgr.patch_size >= 0, "lgr.patch_size must be >= 0 (0 refines on superpoints)"),

@@ -1,10 +1,16 @@
 """The registration pipeline, top-down:
 
     points --describe--> Descriptors --match--> top-K (s = ReLU(C) * w)
-           --ransac_3pt--> T0 --local_geometric_refinement--> T, confidence
+           --coarse (ransac_3pt | consistency_graph)--> T0
+           --local_geometric_refinement--> T --fine (optional ICP)--> T, confidence
 
-With verification.num_starts > 1 (not the paper's recipe) the best distinct RANSAC hypotheses
-are each refined and the refined pose with the largest `overlap_fraction` is kept.
+The paper's recipe (config/cvsd_reg.yaml) is RANSAC then LGR. Stages beyond it, each off there:
+verification.num_starts > 1 refines the best distinct coarse hypotheses and keeps the refined
+pose with the largest `overlap_fraction`; matching.target_points: dense matches the source
+superpoints against every dense target point; coarse.estimator: consistency replaces RANSAC
+by the consistency graph (cvsd_model.coarse); fine.enabled runs ICP of the source's dense
+points against the target's (cvsd_model.fine), whose fitness multiplies the confidence.
+config/relocalization.yaml (the product recipe) turns them on.
 
 `Registrator` holds a configuration and a descriptor backend; `describe` a map once and pass
 the Descriptors to `register` as often as needed. `register()` is the one-off form.
@@ -21,7 +27,9 @@ import torch
 
 from cvsd_model.config import RegistrationConfig, load_config
 from cvsd_model.descriptors.base import Descriptors, make_backend
+from cvsd_model.coarse import consistency_graph
 from cvsd_model.estimation import local_geometric_refinement, overlap_fraction, ransac_3pt
+from cvsd_model.fine import FineTarget, fine_align, fitness_confidence
 from cvsd_model.matching import Correspondences, expand_to_patches, match_descriptors
 
 
@@ -37,6 +45,10 @@ class RegistrationResult:
     diagnostics: dict[str, str] = field(default_factory=dict)
     inlier_source_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     inlier_target_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    #: The fine stage's outcome (fine.enabled): "fitness" (share of source points within
+    #: fine.inlier_distance of the target under `transform`), "rmse" [m], "start_fitness"
+    #: (under the LGR pose), "accepted" (1.0 if ICP's pose replaced LGR's); empty otherwise.
+    fine: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -46,6 +58,7 @@ class RegistrationResult:
             "num_inliers": self.num_inliers,
             "timings": self.timings,
             "diagnostics": self.diagnostics,
+            "fine": self.fine,
         }
 
 
@@ -94,6 +107,7 @@ class Registrator:
         self.device = resolve_device(self.config.device)
         self.backend = make_backend(self.config.backend, self.config)
         self.diagnostics = backend_diagnostics(self.backend)
+        self._fine_target: tuple[torch.Tensor, FineTarget] | None = None  # last target, prepared
 
     def describe(self, points) -> Descriptors:
         """Superpoint descriptors of one cloud; compute a map's once and reuse them."""
@@ -111,6 +125,7 @@ class Registrator:
 
         with torch.inference_mode():
             t0 = time.perf_counter()
+            tgt = self.matching_target(tgt)
             corr = self.match(src, tgt)
             src_xyz = src.points[corr.source_index].to(torch.float64)
             tgt_xyz = tgt.points[corr.target_index].to(torch.float64)
@@ -120,14 +135,9 @@ class Registrator:
             if len(corr) < 3:
                 raise ValueError(f"only {len(corr)} correspondences: the clouds share no matchable structure")
             t0 = time.perf_counter()
+            initial = self.coarse(src_xyz, tgt_xyz, scores)
+            timings["ransac" if cfg.coarse.estimator == "ransac" else "coarse"] = time.perf_counter() - t0
             verify = cfg.verification
-            initial = ransac_3pt(
-                src_xyz, tgt_xyz, scores=scores, num_hypotheses=cfg.ransac.num_hypotheses,
-                inlier_threshold=cfg.ransac.inlier_threshold, seed=cfg.seed, chunk_size=cfg.ransac.chunk_size,
-                num_best=verify.num_starts, distinct_translation=verify.distinct_translation,
-                distinct_rotation_deg=verify.distinct_rotation_deg,
-            )
-            timings["ransac"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()
             dense = "dense_points" in src.extras and "dense_points" in tgt.extras
@@ -157,17 +167,61 @@ class Registrator:
                 T, mask = refined[0]
 
         num_inliers = int(mask.sum())
+        transform = T.cpu().numpy().astype(np.float64)
+        confidence = confidence_from_inliers(num_inliers, cfg.confidence.inlier_midpoint, cfg.confidence.inlier_scale)
+        fine: dict[str, float] = {}
+        if cfg.fine.enabled:
+            t0 = time.perf_counter()
+            outcome = self.fine(src, tgt, transform)
+            transform = outcome.transform
+            confidence *= fitness_confidence(outcome.fitness, cfg.fine.fitness_midpoint, cfg.fine.fitness_scale)
+            fine = {"fitness": outcome.fitness, "rmse": outcome.rmse, "start_fitness": outcome.start_fitness,
+                    "accepted": float(outcome.accepted), "iterations": float(outcome.iterations)}
+            timings["fine"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - start
         return RegistrationResult(
-            transform=T.cpu().numpy().astype(np.float64),
-            confidence=confidence_from_inliers(num_inliers, cfg.confidence.inlier_midpoint, cfg.confidence.inlier_scale),
+            transform=transform,
+            confidence=confidence,
             num_correspondences=len(corr),
             num_inliers=num_inliers,
             timings=timings,
             diagnostics=dict(self.diagnostics),
             inlier_source_points=src_xyz[mask].cpu().numpy(),
             inlier_target_points=tgt_xyz[mask].cpu().numpy(),
+            fine=fine,
         )
+
+    def matching_target(self, tgt: Descriptors) -> Descriptors:
+        """The target rows the source superpoints are matched against: its superpoints, or with
+        matching.target_points: dense (and a backend that keeps dense points) every dense point.
+        Correspondence target indices (Registrator.match) index this Descriptors' points."""
+        if self.config.matching.target_points != "dense" or "dense_features" not in tgt.extras:
+            return tgt
+        return Descriptors(tgt.extras["dense_points"], tgt.extras["dense_features"], tgt.num_input_points,
+                           dict(tgt.extras))
+
+    def coarse(self, src_xyz: torch.Tensor, tgt_xyz: torch.Tensor, scores: torch.Tensor):
+        """The coarse stage on matched coordinates: the paper's 3-point RANSAC or the consistency
+        graph (coarse.estimator); both return a RansacResult whose `candidates` LGR refines."""
+        cfg, verify = self.config, self.config.verification
+        common = dict(scores=scores, inlier_threshold=cfg.ransac.inlier_threshold, num_best=verify.num_starts,
+                      distinct_translation=verify.distinct_translation,
+                      distinct_rotation_deg=verify.distinct_rotation_deg)
+        if cfg.coarse.estimator == "consistency":
+            return consistency_graph(src_xyz, tgt_xyz, compatibility_threshold=cfg.coarse.compatibility_threshold,
+                                     num_seeds=cfg.coarse.num_seeds, neighbours=cfg.coarse.neighbours, **common)
+        return ransac_3pt(src_xyz, tgt_xyz, num_hypotheses=cfg.ransac.num_hypotheses, seed=cfg.seed,
+                          chunk_size=cfg.ransac.chunk_size, **common)
+
+    def fine(self, src: Descriptors, tgt: Descriptors, transform: np.ndarray):
+        """The fine stage (cvsd_model.fine.fine_align): ICP of the source's dense points (its
+        superpoints without them) against the target's, from `transform`. The prepared target
+        is kept for the next call with the same target tensor (a map described once)."""
+        source = src.extras.get("dense_points", src.points)
+        target = tgt.extras.get("dense_points", tgt.points)
+        if self._fine_target is None or self._fine_target[0] is not target:
+            self._fine_target = (target, FineTarget(target.detach().cpu().double().numpy(), self.config.fine))
+        return fine_align(source.detach().cpu().double().numpy(), self._fine_target[1], transform, self.config.fine)
 
     def match(self, src: Descriptors, tgt: Descriptors) -> Correspondences:
         """The top-K superpoint correspondences by s = ReLU(C) * w that RANSAC receives."""

@@ -25,6 +25,25 @@ def compute_fpfh(xyz: np.ndarray, cfg) -> np.ndarray:
     return np.asarray(feature.data, dtype=np.float32).T
 
 
+def open3d_voxels_and_fps(xyz: np.ndarray, voxel_size: float, num_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """Open3D's voxel-grid means and farthest point sampling (C++; `fpfh.implementation: open3d`).
+
+    (N, 3) float64 -> the voxel points (V, 3) float64 and the indices (S,) int64 of
+    min(num_samples, V) of them picked by FPS from index 0, the rule of
+    cvsd_model.sampling.farthest_point_sampling. Open3D returns the picked points, not their
+    indices; each is found back in the voxel points by an exact nearest-neighbour look-up.
+    """
+    from scipy.spatial import cKDTree
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz)))
+    down = np.asarray(pcd.voxel_down_sample(voxel_size).points)
+    num = min(int(num_samples), down.shape[0])
+    picked = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(down))
+                        .farthest_point_down_sample(num).points)
+    _, index = cKDTree(down).query(picked)
+    return down, np.asarray(index, dtype=np.int64)
+
+
 @register_backend("fpfh")
 class FpfhBackend(DescriptorBackend):
     def __init__(self, config):
@@ -35,9 +54,15 @@ class FpfhBackend(DescriptorBackend):
         xyz = points[:, :3].detach().cpu().to(torch.float64)
         if self.cfg.max_range > 0:
             xyz = xyz[torch.linalg.norm(xyz, dim=1) <= self.cfg.max_range]
-        down, _ = voxel_downsample(xyz, self.cfg.voxel_size)
+        num = min(self.num_superpoints, xyz.shape[0])
+        if self.cfg.implementation == "open3d":
+            down, index = open3d_voxels_and_fps(xyz.numpy(), self.cfg.voxel_size, num)
+            down, index = torch.from_numpy(down), torch.from_numpy(index)
+        else:
+            down, _ = voxel_downsample(xyz, self.cfg.voxel_size)
         features = torch.from_numpy(compute_fpfh(down.numpy(), self.cfg))
-        index = farthest_point_sampling(down.to(torch.float32), min(self.num_superpoints, down.shape[0]))
+        if self.cfg.implementation != "open3d":
+            index = farthest_point_sampling(down.to(torch.float32), min(self.num_superpoints, down.shape[0]))
         feats = torch.nn.functional.normalize(features[index], dim=1)
         # Points whose neighbourhood was empty get an all-zero histogram: after normalisation
         # they stay zero and match nothing (cosine 0 -> score 0).
