@@ -5,8 +5,8 @@
 
 Arguments (`ros2 launch cvsd_ros register_node.launch.py --show-args`):
     params_file      ROS 2 parameters file (default: the installed config/register_node.yaml); its
-                     `register_node:` (or node_name), `/**` and fully qualified sections are applied,
-                     so the same file works under any namespace and node name
+                     `/**`, `register_node:`, `<node_name>:` and fully qualified sections are
+                     applied in that order, so the same file works under any namespace and name
     namespace        node namespace ('' by default); node_name (register_node)
     use_sim_time     false; true when playing bags with a /clock
     autostart        true: the node configures and activates itself; false: it waits in
@@ -17,8 +17,10 @@ Arguments (`ros2 launch cvsd_ros register_node.launch.py --show-args`):
     fastdds_profile  Fast DDS profiles file for the node's process (default: the one already in
                      FASTRTPS_DEFAULT_PROFILES_FILE / FASTDDS_DEFAULT_PROFILES_FILE, else the
                      installed config/fastdds_large_data.xml: 16 MB shared memory so large clouds
-                     arrive whole); '' leaves the environment as it is. Publishers of large
-                     clouds on this host need the same profile for best-effort delivery.
+                     arrive whole); `none` (or '' from an including launch file: the command
+                     line cannot pass an empty value) leaves the environment as it is.
+                     Publishers of large clouds on this host need the same profile for
+                     best-effort delivery.
 """
 from __future__ import annotations
 
@@ -37,9 +39,10 @@ PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE
 
 
 def node_parameters(params_file: str, namespace: str, name: str) -> dict:
-    """The parameters of `params_file` that rcl would give /namespace/name, merged in rcl's
-    order (wildcards first, then the node's own sections), as one dict; the node's own section
-    may be keyed by its bare name (`register_node:`) whatever the namespace."""
+    """The parameters of `params_file` for the node /namespace/name as one dict: wildcard
+    sections first, then `register_node:` (the name files are written for), then the node's
+    own name and its fully qualified name. rcl itself would skip a bare `register_node:`
+    section once the node runs in a namespace."""
     path = Path(params_file)
     if not path.is_file():
         raise RuntimeError(f"params_file '{params_file}' does not exist")
@@ -48,7 +51,7 @@ def node_parameters(params_file: str, namespace: str, name: str) -> dict:
         raise RuntimeError(f"params_file '{params_file}' is not a ROS 2 parameters file")
     namespace = "/" + namespace.strip("/") if namespace.strip("/") else ""
     fqn = f"{namespace}/{name}"
-    keys = ["/**", "**", name, "/" + name, fqn.lstrip("/"), fqn]
+    keys = ["/**", "**", "register_node", "/register_node", name, "/" + name, fqn.lstrip("/"), fqn]
     merged: dict = {}
     for key in dict.fromkeys(keys):
         section = data.get(key)
@@ -65,7 +68,7 @@ def _node(context):
                        "autostart": get("autostart").lower() == "true"})
     actions = []
     profile = get("fastdds_profile")
-    if profile:
+    if profile and profile != "none":
         actions += [SetEnvironmentVariable(var, profile) for var in PROFILE_VARS]
     actions.append(LifecycleNode(
         package=PACKAGE, executable="register_node", name=name, namespace=namespace,
@@ -92,6 +95,6 @@ def generate_launch_description() -> LaunchDescription:
             "fastdds_profile",
             default_value=EnvironmentVariable(PROFILE_VARS[0], default_value=EnvironmentVariable(
                 PROFILE_VARS[1], default_value=installed_profile)),
-            description="Fast DDS profiles file for the node ('' keeps the environment as it is)"),
+            description="Fast DDS profiles file for the node ('none' keeps the environment as it is)"),
     ]
     return LaunchDescription([*arguments, OpaqueFunction(function=_node)])

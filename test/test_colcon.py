@@ -133,9 +133,10 @@ def _ros2(install_base: Path, domain_id: int) -> tuple[str, dict[str, str]]:
 
 
 def _pose_over_dds(command: list[str], env: dict[str, str], domain_id: int, pose_topic: str,
-                   map_topic: str, query_topic: str, cwd: Path, on_running=None):
-    """Start `command`, publish the town map and queries, return (pose, T_true, output, rc).
-    The command is stopped as Ctrl-C in a terminal stops it: SIGINT to its process group."""
+                   map_topic: str, query_topic: str, cwd: Path, on_running=None, prepare=None):
+    """Start `command`, publish the town map and queries, return (pose, output, rc, on_running's
+    result); `prepare(node, executor, process)` runs first (e.g. lifecycle transitions). The command is
+    stopped as Ctrl-C in a terminal stops it: SIGINT to its process group."""
     import numpy as np
     import rclpy
     from geometry_msgs.msg import PoseStamped
@@ -163,6 +164,8 @@ def _pose_over_dds(command: list[str], env: dict[str, str], domain_id: int, pose
         node.create_subscription(PoseStamped, pose_topic, poses.append, latched)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
+        if prepare is not None:
+            prepare(node, executor, process)
         map_pub.publish(array_to_cloud(town, "map"))
         deadline, next_query = time.monotonic() + 150.0, 0.0
         while not poses and time.monotonic() < deadline and process.poll() is None:
@@ -191,6 +194,17 @@ def _pose_over_dds(command: list[str], env: dict[str, str], domain_id: int, pose
     assert rte < 0.3 and rre < 1.0, (rte, rre, output[-2000:])
     assert poses[0].header.stamp.sec == 7 and poses[0].header.frame_id == "map"
     return poses[0], output, process.returncode, extra
+
+
+def _node_process(process):
+    """(command line, environment) of the register_node process under `process` (ros2 launch)."""
+    import psutil
+
+    for child in psutil.Process(process.pid).children(recursive=True):
+        cmdline = " ".join(child.cmdline())
+        if "register_node" in cmdline and "--ros-args" in cmdline:
+            return cmdline, child.environ()
+    return None
 
 
 @requires_ros2_cli
@@ -224,24 +238,15 @@ def test_launch_file_is_installed_and_lists_its_arguments(install_base, tmp_path
 def test_ros2_launch_in_a_namespace_answers_with_a_pose_and_sets_the_large_data_profile(install_base, tmp_path):
     """Namespace robot1 with a params file keyed `register_node:` (as users write them): the
     launch file applies it anyway (else the default recipe and TF extrinsics: no pose in time)."""
-    import psutil
-
     domain = _domain(3)
     ros2, env = _ros2(install_base, domain)
     params = _fast_params_file(tmp_path / "params.yaml")
     command = [ros2, "launch", "cvsd_ros", "register_node.launch.py", f"params_file:={params}",
                "namespace:=robot1", "query_points:=/robot1/ouster/points", "map_points:=/prior_map"]
 
-    def node_environment(process):
-        for child in psutil.Process(process.pid).children(recursive=True):
-            cmdline = " ".join(child.cmdline())
-            if "register_node" in cmdline and "--ros-args" in cmdline:
-                return cmdline, child.environ()
-        return None
-
     _, output, returncode, found = _pose_over_dds(command, env, domain, "/robot1/register_node/pose",
                                                   "/prior_map", "/robot1/ouster/points", tmp_path,
-                                                  on_running=node_environment)
+                                                  on_running=_node_process)
     assert returncode == 0, output[-4000:]
     assert found is not None, output[-4000:]
     cmdline, node_env = found
@@ -249,3 +254,45 @@ def test_ros2_launch_in_a_namespace_answers_with_a_pose_and_sets_the_large_data_
     profile = str(install_base / "cvsd_ros" / "share" / "cvsd_ros" / "config" / "fastdds_large_data.xml")
     assert node_env.get("FASTRTPS_DEFAULT_PROFILES_FILE") == profile, node_env.get("FASTRTPS_DEFAULT_PROFILES_FILE")
     assert node_env.get("FASTDDS_DEFAULT_PROFILES_FILE") == profile
+
+
+@requires_ros2_cli
+def test_ros2_launch_with_autostart_false_waits_for_a_lifecycle_manager(install_base, tmp_path):
+    """autostart:=false, as under nav2's lifecycle_manager: the node stays unconfigured until
+    told; configure and activate through its lifecycle services (what the manager calls), then
+    it answers with a pose."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    domain = _domain(4)
+    ros2, env = _ros2(install_base, domain)
+    params = _fast_params_file(tmp_path / "params.yaml")
+    command = [ros2, "launch", "cvsd_ros", "register_node.launch.py", f"params_file:={params}",
+               "autostart:=false", "node_name:=localizer", "fastdds_profile:=none",
+               "query_points:=/lc/points", "map_points:=/lc/map"]
+    states, environments = [], []
+
+    def manage(node, executor, process):
+        def call(client, request):
+            future = client.call_async(request)
+            executor.spin_until_future_complete(future, timeout_sec=60)
+            assert future.done(), f"no answer from {client.srv_name}"
+            return future.result()
+
+        get_state = node.create_client(GetState, "/localizer/get_state")
+        change_state = node.create_client(ChangeState, "/localizer/change_state")
+        deadline = time.monotonic() + 90
+        while not get_state.service_is_ready() and time.monotonic() < deadline and process.poll() is None:
+            executor.spin_once(timeout_sec=0.1)
+        assert get_state.wait_for_service(timeout_sec=5), "the node's lifecycle services never appeared"
+        states.append(call(get_state, GetState.Request()).current_state.label)
+        environments.append(_node_process(process)[1])
+        for transition in (Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE):
+            assert call(change_state, ChangeState.Request(transition=Transition(id=transition))).success
+        states.append(call(get_state, GetState.Request()).current_state.label)
+
+    _, output, returncode, _ = _pose_over_dds(command, env, domain, "/localizer/pose", "/lc/map", "/lc/points",
+                                              tmp_path, prepare=manage)
+    assert states == ["unconfigured", "active"], (states, output[-3000:])
+    assert returncode == 0, output[-4000:]
+    assert not {"FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"} & set(environments[0])
