@@ -1,8 +1,10 @@
-"""`colcon build` of the package into a temporary folder, offline, and what `ros2 run` needs.
+"""`colcon build` of the package into a temporary folder, offline, then what users run on it.
 
 `ros2 run cvsd_ros register_node` looks the package up in the ament index (AMENT_PREFIX_PATH)
-and executes <prefix>/lib/cvsd_ros/register_node. There is no ros2 CLI here, so the test does
-those two steps itself: resolve the prefix with ament_index_python, then run that file.
+and executes <prefix>/lib/cvsd_ros/register_node: the first tests check those two steps
+without the ros2 command. The rest run `ros2 run` and `ros2 launch` for real (the ros2 command,
+launch and launch_ros that scripts/bootstrap.sh builds from ../shared/ros; skipped without
+them), each ending with a pose received over DDS.
 """
 from __future__ import annotations
 
