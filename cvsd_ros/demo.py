@@ -188,9 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     node_log = workdir / "register_node.log"
     # The bag player publishes reliably; a reliable subscription then gets every scan between
     # processes (best effort loses most large clouds over Fast DDS's default UDP/SHM buffers).
+    # The demo bag has no TF: its scans are the robot's base frame (static identity extrinsic).
+    # Its stamps are the recorded ones, so the node runs on the bag's /clock (use_sim_time) and
+    # max_scan_age ages scans by bag time, as on a robot replaying a bag.
     command = [sys.executable, "-m", "cvsd_ros.register_node", "--ros-args", "--params-file", str(params_file),
                "-r", f"query_points:={bagtool.QUERY_TOPIC}", "-r", f"map_points:={bagtool.MAP_TOPIC}",
-               "-p", "query_qos:=reliable"]
+               "-p", "query_qos:=reliable", "-p", "extrinsic_source:=static", "-p", "use_sim_time:=true"]
     print("cvsd-demo: starting " + " ".join(["register_node"] + command[3:]))
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     log_file = open(node_log, "w")
@@ -208,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     spinner.start()
     failure = ""
     try:
-        bagtool.play_bag(bag_path, node, topics=[bagtool.MAP_TOPIC], wait_for_subscribers=30.0, progress=False)
+        bagtool.play_bag(bag_path, node, topics=[bagtool.MAP_TOPIC], wait_for_subscribers=30.0, progress=False,
+                         clock=True)
         print("cvsd-demo: map published; waiting for the node to describe it ...")
         if not _wait(lambda: listener.state().get("state") in ("waiting_for_query", "localized", "low_confidence"),
                      args.map_timeout, process):
@@ -217,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"cvsd-demo: {listener.state().get('message', '')}; playing scans at rate {args.rate}")
             bagtool.play_bag(bag_path, node, topics=[bagtool.QUERY_TOPIC, bagtool.GT_TOPIC],
-                                      rate=args.rate, wait_for_subscribers=10.0, delay=1.0, progress=False)
+                             rate=args.rate, wait_for_subscribers=10.0, delay=1.0, progress=False, clock=True)
 
             played_at = time.monotonic()
 

@@ -70,6 +70,7 @@ from geometry_msgs.msg import Pose, PoseArray, PoseStamped, PoseWithCovarianceSt
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
@@ -600,7 +601,11 @@ class RegisterNode(LifecycleNode):
         self.candidates_pub = self.create_lifecycle_publisher(PoseArray, "~/candidates", latched)
         self.initialpose_out_pub = self.create_lifecycle_publisher(PoseWithCovarianceStamped, "initialpose_out", 1)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.diagnostics_timer = self.create_timer(self._value("diagnostics_period"), self.publish_diagnostics)
+        # Diagnostics and the QoS check run on the steady clock: with use_sim_time a paused or
+        # finished bag stops ROS time, and a node that stops reporting looks dead.
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.diagnostics_timer = self.create_timer(self._value("diagnostics_period"), self.publish_diagnostics,
+                                                   clock=self._steady)
         if self._tf2 is not None and (self.extrinsic_source == "tf" or self.odometry_source in ("tf", "auto")
                                       or self.publish_tf):
             self._tf_buffer = self._tf2.Buffer(node=self)
@@ -660,7 +665,7 @@ class RegisterNode(LifecycleNode):
         self._service_group = MutuallyExclusiveCallbackGroup()  # a waiting ~/relocalize blocks no subscription
         self.relocalize_srv = self.create_service(Trigger, "~/relocalize", self.on_relocalize,
                                                   callback_group=self._service_group)
-        self.qos_timer = self.create_timer(1.0, self._match_query_publishers) \
+        self.qos_timer = self.create_timer(1.0, self._match_query_publishers, clock=self._steady) \
             if self._value("query_qos") == "auto" else None
         self.tf_timer = self.create_timer(1.0 / self._value("tf_publish_rate"), self._rebroadcast_map_odom) \
             if self.publish_tf else None
@@ -1037,9 +1042,11 @@ class RegisterNode(LifecycleNode):
     def _on_map_ready(self, prepared: SubmapMap) -> None:
         if self._shutting_down():
             return
+        how = "read from the map cache (described once in" if self.relocalizer.last_map_from_cache else "described in"
         self.get_logger().info(
             f"map ready: {prepared.num_input_points} points -> {prepared.num_points} after downsampling, "
-            f"{len(prepared.submaps)} submap(s) described in {prepared.describe_seconds:.1f} s")
+            f"{len(prepared.submaps)} submap(s) {how} {prepared.describe_seconds:.1f} s"
+            + (")" if self.relocalizer.last_map_from_cache else ""))
         self.publish_diagnostics()
 
     def _on_worker_error(self, stage: str, message: str, job: Any) -> None:

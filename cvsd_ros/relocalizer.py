@@ -567,6 +567,7 @@ class Relocalizer:
         self._threads: list[threading.Thread] = []
         self._map: SubmapMap | None = None
         self._screen_index: tuple[str, Any] | None = None
+        self.last_map_from_cache = False
         self._stats = RelocalizerStats()
 
     # -- settings ---------------------------------------------------------------------------
@@ -671,6 +672,7 @@ class Relocalizer:
         hi = np.max([s.bounds[2:] for s in prepared.submaps], axis=0)
         with self._lock:
             self._map = prepared
+            self.last_map_from_cache = cached
             # Anchors belong to the old map; a new map is searched from scratch.
             self.policy.clear()
             self.policy.map_extent = float(np.hypot(*(hi - lo)))
