@@ -71,11 +71,13 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.time import Time
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float32, Header
@@ -795,9 +797,6 @@ class RegisterNode(LifecycleNode):
     # -- frames and odometry (worker thread, just before registration) -----------------------
 
     def _lookup(self, target: str, source: str, stamp) -> np.ndarray:
-        from rclpy.duration import Duration
-        from rclpy.time import Time
-
         when = Time.from_msg(stamp) if stamp is not None else Time()
         transform = self._tf_buffer.lookup_transform(target, source, when,
                                                      timeout=Duration(seconds=self._value("tf_timeout")))
@@ -822,6 +821,9 @@ class RegisterNode(LifecycleNode):
             if T is not None or source == "topic":
                 return T, "topic" if T is not None else "none"
         if source in ("tf", "auto") and self._tf_buffer is not None:
+            # auto in a stack without odom -> base TF must not wait tf_timeout on every scan.
+            if source == "auto" and not self._tf_buffer.can_transform(self.odom_frame, self.base_frame, Time()):
+                return None, "none"
             try:
                 return self._lookup(self.odom_frame, self.base_frame, stamp), "tf"
             except Exception:
@@ -1017,9 +1019,6 @@ class RegisterNode(LifecycleNode):
     def _broadcast_map_odom(self, T_map_odom: np.ndarray, stamp) -> None:
         if self._tf_broadcaster is None:
             return
-        from rclpy.duration import Duration
-        from rclpy.time import Time
-
         stamped = TransformStamped()
         stamped.header.frame_id, stamped.child_frame_id = self.map_frame, self.odom_frame
         when = Time.from_msg(stamp) if stamp is not None else self.get_clock().now()

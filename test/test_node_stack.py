@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import math
 import os
-import time
 
 import numpy as np
 import pytest
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped, TransformStamped
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
@@ -30,7 +28,7 @@ from sensor_msgs.msg import PointCloud2
 from cvsd_model.io import write_points
 from cvsd_ros import register_node as register_node_module
 from cvsd_ros.pointcloud2 import array_to_cloud
-from cvsd_ros.register_node import RegisterNode, RegisterNodeError
+from cvsd_ros.register_node import RegisterNodeError
 from test_register_node import FAST_PARAMS, Harness, build_node, diagnostic_values, pose_to_matrix
 from test_relocalizer import crop_query, make_town_map, pose_errors, yaw_transform
 
