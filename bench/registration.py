@@ -70,7 +70,7 @@ from cvsd_model.geometry import SUCCESS_THRESHOLDS, invert_transform, transform_
 from cvsd_model.io import load_kitti_pairs, load_reference_pairs, read_points  # noqa: E402
 from cvsd_model.eval.report import write_markdown_section  # noqa: E402
 
-METHODS = ("ours", "ours_alt", "open3d", "kiss")   # every key a report knows; a run picks some
+METHODS = ("ours", "ours_alt", "open3d", "kiss", "kiss_fine")   # every key a report knows; a run picks some
 METHOD_LABELS = {
     # FPFH descriptors through this project's pose pipeline are not CVSD-Reg (no learned
     # descriptor); "ours" is relabelled CVSD-Reg only when --set backend=cvsd runs the student.
@@ -78,7 +78,10 @@ METHOD_LABELS = {
     "ours_alt": "FPFH + CVSD-Reg pose pipeline with --alt-set overrides",  # renamed by --alt-config
     "open3d": "Open3D FPFH + RANSAC",
     "kiss": "KISS-Matcher 1.0.2",
+    "kiss_fine": "KISS-Matcher 1.0.2 + the fine stage of config/relocalization.yaml",
 }
+#: The recipe whose fine stage the kiss_fine peer runs (--fine-config changes it).
+FINE_CONFIG = REPO / "config" / "relocalization.yaml"
 VARIANTS = ("full", "sparse", "dropout", "q_beam4", "q_beam8", "q_rand25", "q_rand10")
 #: Cross-density variants (issue 13): only the query (source) is thinned, the target keeps its
 #: full density, as for a cheap LiDAR in a map made by a survey sensor.
@@ -356,15 +359,19 @@ class Ours(LibraryMethod):
         return out
 
 
-def make_methods(names, overrides=None, alt_overrides=None) -> dict:
+def make_methods(names, overrides=None, alt_overrides=None, fine_config=None) -> dict:
     """The methods by key, all from the library's harness (cvsd_model.eval.methods).
     `overrides` (dotted config keys) change this project's config only, `alt_overrides`
     configure the second instance "ours_alt"; the peers always use the default config's voxel
     size and FPFH radii."""
     from cvsd_model.eval.methods import make_method
+    from cvsd_model.config import load_config
+    kiss_voxel = load_config().fpfh.voxel_size  # KISS-Matcher at the default config's voxel, as "kiss"
     factories = {"ours": lambda: Ours(overrides), "ours_alt": lambda: Ours(alt_overrides, key="ours_alt"),
                  "open3d": lambda: LibraryMethod("open3d", make_method("open3d")),
-                 "kiss": lambda: LibraryMethod("kiss", make_method("kiss-matcher"))}
+                 "kiss": lambda: LibraryMethod("kiss", make_method("kiss-matcher")),
+                 "kiss_fine": lambda: LibraryMethod("kiss_fine", make_method(
+                     "kiss-matcher-fine", config=fine_config or FINE_CONFIG, kiss_voxel=kiss_voxel))}
     return {name: factories[name]() for name in names}
 
 
@@ -406,6 +413,10 @@ def run_one(method, case: Case, source, target) -> dict:
             row[k] = out[k]
     if out.get("extra"):
         row["extra"] = dict(out["extra"])
+        coarse = row["extra"].pop("coarse_transform", None)
+        if coarse is not None and T_gt is not None:  # the pose before the fine stage
+            c_rte, c_rre = registration_errors(np.asarray(coarse), T_gt)
+            row["extra"].update(coarse_rte_m=round(float(c_rte), 4), coarse_rre_deg=round(float(c_rre), 4))
     if method.key == "ours" and T_gt is not None and out.get("T") is not None and not row["success_1m_2deg"]:
         try:
             row["extra"]["diagnosis"] = method.diagnose(source, target, T_gt, out["T"])
@@ -464,7 +475,7 @@ def run_benchmark(args, cases: list[Case], csv_path: Path) -> None:
     done: set[tuple[str, str]] = set()
     if args.resume and csv_path.is_file():
         done = {(row["case_id"], row["method"]) for row in read_rows(csv_path)}
-    methods = make_methods(args.methods, args.overrides, args.alt_overrides)
+    methods = make_methods(args.methods, args.overrides, args.alt_overrides, getattr(args, "fine_config", None))
     clouds = Clouds(args.data, args.seed)
     warm_up(methods, clouds, cases)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
@@ -675,6 +686,7 @@ def render_markdown(rows, stats, conf, targets, meta) -> str:
         lines.append("")
         lines.append("Peer runs that raised (counted as failures): " + "; ".join(
             f"{r['method']} {r['case_id']}: {r['error']}" for r in peer_errors))
+    lines += render_cross(rows)
     lines.append("")
     lines.append("#### Targets (issue 2)")
     lines.append("")
@@ -691,6 +703,111 @@ def render_markdown(rows, stats, conf, targets, meta) -> str:
     return "\n".join(lines)
 
 
+def _coarse_ok(row: dict, t: float = 2.0, r: float = 5.0) -> bool:
+    """Whether the pose before the fine stage (a recipe with one, or kiss_fine's KISS-Matcher
+    pose) was within t m / r deg; rows without a fine stage use their final pose."""
+    extra = row.get("extra") or {}
+    rte, rre = extra.get("coarse_rte_m", row["rte_m"]), extra.get("coarse_rre_deg", row["rre_deg"])
+    return bool(success_flags(float(rte), float(rre), t, r))
+
+
+def cross_density_summary(rows: list[dict], min_confidence: float = 0.9) -> dict:
+    """Issue 13's families: cross-density (query thinned, target dense: the q_* variants of the
+    precise and self groups), full density (variant full of the precise and loose groups) and
+    both together, per method: SR at the three thresholds, the coarse stage's SR at 2 m / 5 deg,
+    median time, and wrong poses (outside 1 m / 2 deg) with confidence >= min_confidence."""
+    families = {
+        "cross-density": lambda r: r["variant"] in CROSS_VARIANTS and r["group"] in ("precise", "self"),
+        "full density": lambda r: r["variant"] == "full" and r["group"] in ("precise", "loose"),
+    }
+    families["cross + full"] = lambda r: families["cross-density"](r) or families["full density"](r)
+    for v in CROSS_VARIANTS:
+        families[v] = lambda r, v=v: r["variant"] == v and r["group"] in ("precise", "self")
+    out = {}
+    for fam, keep in families.items():
+        for method in METHODS:
+            sel = [r for r in rows if r["method"] == method and keep(r)]
+            if not sel:
+                continue
+            rte = np.array([r["rte_m"] for r in sel], dtype=float)
+            rre = np.array([r["rre_deg"] for r in sel], dtype=float)
+            ok = np.array([bool(r["success_1m_2deg"]) for r in sel])
+            score = np.array([float(r["score"]) if r.get("score") not in ("", None) and not r.get("error")
+                              else -math.inf for r in sel])
+            out[(fam, method)] = {
+                "n": len(sel), "sr": success_rates(rte, rre),
+                "coarse_sr_2m5deg": float(np.mean([_coarse_ok(r) for r in sel])),
+                "median_time": float(np.median([r["time_s"] for r in sel])),
+                "wrong_confident": int(np.sum(~ok & (score >= min_confidence))),
+                "wrong": int(np.sum(~ok)),
+            }
+    return out
+
+
+def render_cross(rows: list[dict], min_confidence: float = 0.9) -> list[str]:
+    """The issue-13 tables and targets (empty when the run has no cross-density case)."""
+    summary = cross_density_summary(rows, min_confidence)
+    if not any(k[0] == "cross-density" for k in summary):
+        return []
+    lines = ["", "#### Sparse query against a dense map (issue 13)", "",
+             f"Families: cross-density = the `q_*` variants (query thinned, target at full density) of the "
+             f"precise and self groups; full density = variant `full` of the precise and loose groups. "
+             f"coarse SR@2m/5deg = the pose before the fine stage (LGR's; KISS-Matcher's own for the "
+             f"KISS-Matcher + fine row; the final pose for recipes without a fine stage). Wrong = outside "
+             f"1 m / 2 deg; 'wrong >= {min_confidence:g}' counts those whose confidence reaches the node's "
+             f"default min_confidence ({min_confidence:g}; KISS-Matcher's score is an inlier count, not a "
+             f"confidence, so its count is not comparable).", "",
+             "| family | method | cases | SR@0.5m/1deg | SR@1m/2deg | SR@2m/5deg | coarse SR@2m/5deg | "
+             f"median time [s] | wrong | wrong >= {min_confidence:g} |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    fams = ["cross-density", *CROSS_VARIANTS, "full density", "cross + full"]
+    for fam in fams:
+        for method in METHODS:
+            st = summary.get((fam, method))
+            if st is None:
+                continue
+            wc = "-" if method.startswith("kiss") else str(st["wrong_confident"])
+            lines.append(f"| {fam} | {METHOD_LABELS[method]} | {st['n']} | {_fmt_pct(st['sr'][0])} | "
+                         f"{_fmt_pct(st['sr'][1])} | {_fmt_pct(st['sr'][2])} | {_fmt_pct(st['coarse_sr_2m5deg'])} | "
+                         f"{_fmt(st['median_time'], 2)} | {st['wrong']} | {wc} |")
+    me, base, kiss, kfine = "ours_alt", "ours", "kiss", "kiss_fine"
+    get = lambda fam, m: summary.get((fam, m))  # noqa: E731
+    targets = []
+    a, k = get("cross + full", me), get("cross + full", kiss)
+    if a and k:
+        targets.append(("strict SR (0.5 m / 1 deg) >= 90 % and above KISS-Matcher's, cross + full",
+                        a["sr"][0] >= 0.9 and a["sr"][0] > k["sr"][0],
+                        f"{_fmt_pct(a['sr'][0])} % vs KISS-Matcher {_fmt_pct(k['sr'][0])} %"
+                        + (f", KISS-Matcher + fine {_fmt_pct(get('cross + full', kfine)['sr'][0])} %"
+                           if get("cross + full", kfine) else "")))
+    a, k = get("cross-density", me), get("cross-density", kiss)
+    if a and k:
+        targets.append(("coarse stage within 2 m / 5 deg at least as often as KISS-Matcher within 1 m / 2 deg, "
+                        "cross-density", a["coarse_sr_2m5deg"] >= k["sr"][1] - 1e-12,
+                        f"{_fmt_pct(a['coarse_sr_2m5deg'])} % vs {_fmt_pct(k['sr'][1])} %"))
+    a, b = get("full density", me), get("full density", base)
+    if a and b:
+        targets.append(("no loss on the full-density cases (SR@1m/2deg and strict SR vs the recipe before)",
+                        a["sr"][1] >= b["sr"][1] - 1e-12 and a["sr"][0] >= b["sr"][0] - 1e-12,
+                        f"{_fmt_pct(a['sr'][1])} / {_fmt_pct(a['sr'][0])} % vs {_fmt_pct(b['sr'][1])} / "
+                        f"{_fmt_pct(b['sr'][0])} %"))
+    a, k = get("cross + full", me), get("cross + full", kiss)
+    if a and k:
+        targets.append(("median wall time per pair <= KISS-Matcher's, cross + full (both descriptors included)",
+                        a["median_time"] <= k["median_time"],
+                        f"{a['median_time']:.2f} s vs {k['median_time']:.2f} s"))
+    a, b = get("cross + full", me), get("cross + full", base)
+    if a:
+        targets.append((f"no wrong pose reaches confidence {min_confidence:g}, cross + full",
+                        a["wrong_confident"] == 0,
+                        f"after {a['wrong_confident']} of {a['wrong']} wrong poses"
+                        + (f"; before ({METHOD_LABELS[base]}) {b['wrong_confident']} of {b['wrong']}" if b else "")))
+    lines += ["", "Targets (issue 13), this run:", ""]
+    for text, ok, detail in targets:
+        lines.append(f"- {text}: {'met' if ok else '**missed**'} ({detail})")
+    return lines
+
+
 def plot(rows, stats, conf, path: Path):
     import matplotlib
     matplotlib.use("Agg")
@@ -701,7 +818,8 @@ def plot(rows, stats, conf, path: Path):
     keys = [(g, v) for g in GROUPS for v in VARIANTS if any((g, v, m) in stats for m in METHODS)]
     present = [m for m in METHODS if any(k[2] == m for k in stats)]
     width = 0.8 / max(len(present), 1)
-    colors = {"ours": "tab:blue", "ours_alt": "tab:purple", "open3d": "tab:orange", "kiss": "tab:green"}
+    colors = {"ours": "tab:blue", "ours_alt": "tab:purple", "open3d": "tab:orange", "kiss": "tab:green",
+              "kiss_fine": "tab:olive"}
     for k, method in enumerate(present):
         values = [100 * stats[(g, v, method)]["sr"][1] if (g, v, method) in stats else np.nan for g, v in keys]
         xs = np.arange(len(keys)) + (k - (len(present) - 1) / 2) * width
@@ -761,6 +879,15 @@ def cases_text(cases: list[Case], args) -> str:
                args.first_offset else "."))
 
 
+def cpu_flags() -> list[str]:
+    """The CPU's avx512f / avx512_bf16 / amx_bf16 flags (recorded with every timing)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return []
+    return sorted({f for f in ("avx512f", "avx512_bf16", "amx_bf16") if re.search(rf"\b{f}\b", text)})
+
+
 def describe_run(args, command: str) -> dict:
     """What a run was: command, date, machine, versions, case settings (saved beside the CSV)."""
     import open3d
@@ -784,7 +911,8 @@ def describe_run(args, command: str) -> dict:
         "offsets_per_pair": args.offsets_per_pair, "variants": args.variants, "methods": args.methods,
         "seed": args.seed, "quick": args.quick, "no_negatives": args.no_negatives,
         "overrides": args.overrides, "alt_overrides": args.alt_overrides, "alt_label": args.alt_label,
-        "first_offset": args.first_offset,
+        "first_offset": args.first_offset, "self_pairs": args.self_pairs, "ours_label": args.ours_label,
+        "cpu_flags": cpu_flags(),
     }
 
 
@@ -798,6 +926,14 @@ def main(argv=None):
                         help="comma-separated subset of " + ", ".join(METHODS) + " (ours_alt is added by "
                              "--alt-set / --alt-config)")
     parser.add_argument("--quick", action="store_true", help="a few pairs, one offset, two negatives")
+    parser.add_argument("--self-pairs", action="store_true",
+                        help="also register each scan of SELF_SCANS against itself (group self, exact "
+                             "reference; only with thinning variants)")
+    parser.add_argument("--config", dest="ours_config", type=Path, default=None, metavar="FILE",
+                        help="run this project (method ours) with the keys of this partial config YAML, "
+                             "e.g. config/fpfh_recipe.yaml (--set items win over it)")
+    parser.add_argument("--fine-config", type=Path, default=None, metavar="FILE",
+                        help="recipe whose fine stage the kiss_fine peer runs (default config/relocalization.yaml)")
     parser.add_argument("--no-negatives", action="store_true")
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--out", type=Path, default=None,
@@ -829,6 +965,18 @@ def main(argv=None):
     args.overrides = parse_overrides(args.set_items)
     args.alt_overrides = parse_overrides(args.alt_items)
     args.alt_label = None
+    args.ours_label = None
+    if args.ours_config is not None:
+        import yaml
+        from cvsd_model.config import ConfigError, flatten, load_config
+        try:
+            load_config(args.ours_config)
+        except ConfigError as exc:
+            parser.error(f"--config: {exc}")
+        partial = yaml.safe_load(args.ours_config.read_text()) or {}
+        args.overrides = {**flatten(partial), **args.overrides}
+        args.ours_label = (f"FPFH + CVSD-Reg pose pipeline with "
+                           f"`{os.path.relpath(args.ours_config.resolve(), REPO)}`")
     if args.alt_config is not None:
         import yaml
         from cvsd_model.config import ConfigError, flatten, load_config
@@ -862,7 +1010,7 @@ def main(argv=None):
         # Report what the CSV's run was, not this re-report's defaults.
         run_meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
         for key in ("offsets_per_pair", "variants", "methods", "seed", "quick", "no_negatives", "overrides",
-                    "alt_overrides", "alt_label", "first_offset"):
+                    "alt_overrides", "alt_label", "first_offset", "self_pairs", "ours_label"):
             if key in run_meta:
                 setattr(args, key, run_meta[key])
     else:
@@ -873,11 +1021,13 @@ def main(argv=None):
         args.alt_label = "FPFH + CVSD-Reg pose pipeline with " + args.alt_label[len("CVSD-Reg with "):]
     if args.alt_label:
         METHOD_LABELS["ours_alt"] = args.alt_label
+    if getattr(args, "ours_label", None):
+        METHOD_LABELS["ours"] = args.ours_label
     if (args.overrides or {}).get("backend") == "cvsd":
         checkpoint = Path(str((args.overrides or {}).get("cvsd.checkpoint", "?"))).name
         METHOD_LABELS["ours"] = f"CVSD-Reg (checkpoint {checkpoint})"
     cases = build_cases(args.data, args.offsets_per_pair, args.variants, args.seed, args.quick,
-                        not args.no_negatives, args.first_offset)
+                        not args.no_negatives, args.first_offset, getattr(args, "self_pairs", False))
     if args.from_csv:
         rows = read_rows(args.from_csv)
     else:

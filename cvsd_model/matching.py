@@ -33,9 +33,13 @@ def cosine_similarity(source_features: torch.Tensor, target_features: torch.Tens
 def mutual_nearest_neighbours(similarity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Pairs (i, j) where j is i's best match and i is j's best match. Returns index tensors."""
     best_target = similarity.argmax(dim=1)  # (M,)
-    best_source = similarity.argmax(dim=0)  # (N,)
+    # Only the columns some row picked can close a mutual pair: the column argmax runs on those
+    # (the same first-maximum rule as similarity.argmax(dim=0), so the same pairs), which for a
+    # dense target (N >> M) skips most of the strided column scan.
+    columns, slot = torch.unique(best_target, return_inverse=True)
+    best_source = similarity[:, columns].argmax(dim=0)  # (C,)
     source_index = torch.arange(similarity.shape[0], device=similarity.device)
-    mutual = best_source[best_target] == source_index
+    mutual = best_source[slot] == source_index
     return source_index[mutual], best_target[mutual]
 
 

@@ -49,6 +49,8 @@ class RegistrationResult:
     #: fine.inlier_distance of the target under `transform`), "rmse" [m], "start_fitness"
     #: (under the LGR pose), "accepted" (1.0 if ICP's pose replaced LGR's); empty otherwise.
     fine: dict[str, float] = field(default_factory=dict)
+    #: The pose before the fine stage (LGR's), (4, 4) T_target_source; None without a fine stage.
+    coarse_transform: np.ndarray | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -170,7 +172,9 @@ class Registrator:
         transform = T.cpu().numpy().astype(np.float64)
         confidence = confidence_from_inliers(num_inliers, cfg.confidence.inlier_midpoint, cfg.confidence.inlier_scale)
         fine: dict[str, float] = {}
+        coarse_transform = None
         if cfg.fine.enabled:
+            coarse_transform = transform
             t0 = time.perf_counter()
             outcome = self.fine(src, tgt, transform)
             transform = outcome.transform
@@ -189,6 +193,7 @@ class Registrator:
             inlier_source_points=src_xyz[mask].cpu().numpy(),
             inlier_target_points=tgt_xyz[mask].cpu().numpy(),
             fine=fine,
+            coarse_transform=coarse_transform,
         )
 
     def matching_target(self, tgt: Descriptors) -> Descriptors:

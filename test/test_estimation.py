@@ -129,3 +129,48 @@ def test_overlap_fraction_counts_source_points_in_target_cells():
     pivot = torch.tensor([5.0, 5.0, 0.0], dtype=torch.float64)
     T[:3, 3] = pivot - R @ pivot
     assert overlap_fraction(centres, centres, T[None], 1.0).item() == 1.0
+
+
+def test_consistency_graph_recovers_pose_where_ransac_at_the_same_budget_does_not():
+    """1000 correspondences, 98 % outliers (20 inliers): an all-inlier triplet has probability
+    (0.02)^3 = 8e-6 per RANSAC hypothesis, so 1000 hypotheses find one with probability 0.8 %;
+    the consistency graph scores the same 1000 hypotheses (num_seeds) and finds the clique."""
+    from cvsd_model.coarse import consistency_graph
+
+    src, tgt, T = correspondences(1000, 0.98, 0.05, seed=3)
+    graph = consistency_graph(src, tgt, inlier_threshold=0.6, compatibility_threshold=0.6,
+                              num_seeds=1000, neighbours=15)
+    rte, rre = relative_errors(graph.transform.numpy(), T)
+    assert rte < 0.1 and rre < 0.5, (rte, rre)
+    assert graph.num_inliers >= 18
+    for seed in range(3):
+        ransac = ransac_3pt(src, tgt, num_hypotheses=1000, inlier_threshold=0.6, seed=seed)
+        rte, rre = relative_errors(ransac.transform.numpy(), T)
+        assert rte > 1.0 or rre > 2.0, f"seed {seed}: RANSAC found the pose ({rte:.2f} m, {rre:.2f} deg)"
+
+
+def test_consistency_graph_candidates_are_distinct_and_best_first():
+    from cvsd_model.coarse import consistency_graph
+
+    src, tgt, T = correspondences(400, 0.7, 0.05, seed=5)
+    out = consistency_graph(src, tgt, inlier_threshold=0.6, compatibility_threshold=0.6, num_seeds=100,
+                            neighbours=15, num_best=4)
+    assert torch.equal(out.candidates[0], out.transform)
+    rte, rre = relative_errors(out.transform.numpy(), T)
+    assert rte < 0.1 and rre < 0.5
+    for a in range(out.candidates.shape[0]):
+        for b in range(a):
+            d_t, d_r = relative_errors(out.candidates[a].numpy(), out.candidates[b].numpy())
+            assert d_t > 1.0 or d_r > 3.0
+
+
+def test_mutual_nearest_neighbours_matches_the_full_column_argmax():
+    """The column argmax runs only on picked columns; the pairs are those of the full rule."""
+    gen = torch.Generator().manual_seed(0)
+    sim = torch.rand(300, 5000, generator=gen)
+    sim[:, 17] = sim[:, 17] * 0.1 + 0.95  # a column many rows pick, one row wins it
+    i, j = mutual_nearest_neighbours(sim)
+    best_t, best_s = sim.argmax(dim=1), sim.argmax(dim=0)
+    rows = torch.arange(300)
+    keep = best_s[best_t] == rows
+    assert torch.equal(i, rows[keep]) and torch.equal(j, best_t[keep])

@@ -14,6 +14,8 @@ each scan's own frame, and the cameras where a method needs them) and returns on
   and radii, distance threshold 1.5 voxel;
 - ``kiss-matcher``: KISS-Matcher (``kiss_matcher`` package) with its default config at the
   config's FPFH voxel;
+- ``kiss-matcher-fine``: KISS-Matcher, then this project's fine stage (the config's ``fine``
+  keys; ICP through small_gicp), the fair peer of a recipe with a fine stage;
 - ``dinov2-projection``: the paper's test-time DINOv2 projection ablation (Table "Test-time
   DINOv2 projection vs distilled descriptors"): DINOv2 features of the frame's cameras lifted
   onto its points (cvsd_model.teacher: Eq. 1-2, pixel-centre convention), superpoints by FPS
@@ -49,6 +51,7 @@ __all__ = [
     "FpfhPipelineMethod",
     "Open3DRansacMethod",
     "KissMatcherMethod",
+    "KissMatcherFineMethod",
     "Dinov2ProjectionMethod",
     "lifted_descriptors",
 ]
@@ -176,9 +179,13 @@ class PipelineMethod(Method):
         for key, value in result.timings.items():
             if key not in ("describe_source", "describe_target", "total"):
                 timings[key] = value
+        info: dict[str, Any] = dict(result.diagnostics)
+        info.update({f"fine_{k}": v for k, v in result.fine.items()})
+        if result.coarse_transform is not None:  # the pose before the fine stage
+            info["coarse_transform"] = np.round(result.coarse_transform, 6).tolist()
         return MethodOutput(result.transform, float(result.confidence), True,
                             int(result.num_inliers), int(result.num_correspondences), timings,
-                            dict(result.diagnostics))
+                            info)
 
 
 @register_method("cvsd")
@@ -294,6 +301,50 @@ class KissMatcherMethod(Method):
                             {"extraction": float(matcher.get_extraction_time()),
                              "matching": float(matcher.get_matching_time())},
                             {"rotation_inliers": int(matcher.get_num_rotation_inliers())})
+
+
+@register_method("kiss-matcher-fine")
+class KissMatcherFineMethod(KissMatcherMethod):
+    """KISS-Matcher followed by this project's fine stage (cvsd_model.fine, the config's
+    ``fine`` keys, whether or not ``fine.enabled``): both clouds thinned to Open3D voxel means
+    at ``fpfh.voxel_size`` (the dense points the pipeline's own fine stage aligns), then ICP
+    from KISS-Matcher's pose. Refinement is not part of KISS-Matcher; this is the fair peer of
+    a recipe with a fine stage. KISS-Matcher itself runs at `kiss_voxel` (default: the
+    config's voxel). Score: KISS-Matcher's final inliers, as for kiss-matcher."""
+
+    def __init__(self, config, config_path: str | None = None, kiss_voxel: float | None = None):
+        super().__init__(config, config_path)
+        self.fine_config = config.fine
+        self.fine_voxel = float(config.fpfh.voxel_size)
+        if kiss_voxel is not None:
+            self.voxel = float(kiss_voxel)
+        self.label = f"KISS-Matcher {getattr(self.km, '__version__', '?')} + fine stage ({self.fine_config.method})"
+
+    def settings(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        return {**super().settings(), "fine": asdict(self.fine_config), "fine_voxel": self.fine_voxel}
+
+    def _voxels(self, points) -> np.ndarray:
+        import open3d as o3d
+
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+            np.ascontiguousarray(_as_points(points)[:, :3], dtype=np.float64)))
+        return np.asarray(pcd.voxel_down_sample(self.fine_voxel).points)
+
+    def register(self, source, target) -> MethodOutput:
+        from cvsd_model.fine import FineTarget, fine_align
+
+        out = super().register(source, target)
+        out.info["coarse_transform"] = np.round(out.transform, 6).tolist()  # KISS-Matcher's own pose
+        t0 = time.perf_counter()
+        fine = fine_align(self._voxels(source), FineTarget(self._voxels(target), self.fine_config),
+                          out.transform, self.fine_config)
+        out.timings["fine"] = time.perf_counter() - t0
+        out.transform = fine.transform
+        out.info.update({"fine_fitness": fine.fitness, "fine_start_fitness": fine.start_fitness,
+                         "fine_accepted": float(fine.accepted), "fine_rmse": fine.rmse})
+        return out
 
 
 # --------------------------------------------------------------------------------------------
