@@ -293,14 +293,7 @@ def markdown(report: dict) -> str:
         lines.append(f"| {which} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "Reading: without a floor the inlier model (i.i.d. residuals of the dense LGR pairs) is far too"
-        " certain: hundreds to thousands of correlated inliers shrink its covariance far below the real"
-        " error, so almost no error falls inside it. The floors carry what it cannot see (correlated"
-        " residuals, reference error: KITTI's references are ICP-refined, Ouster's the vendor's odometry,"
-        " AV2's the dataset's ego poses). Selection and report sets are different scan pairs of the"
-        " same recordings, some sharing a scan, and each pair appears under several offsets and two"
-        " variants, so the cases are not independent; the simulated pairs (exact ground truth) are"
-        " a different domain.",
+        reading(report),
         "",
         f"Cases: real = the precise pairs of reference_pairs.json x {report['offsets']} offset(s) x"
         f" (full, dropout), seed {report['seed']}; selection pairs: {', '.join(SELECTION_PAIRS)}; simulated ="
@@ -309,9 +302,41 @@ def markdown(report: dict) -> str:
         f" `pose_covariance(..., floor=...)` match the additive shortcut of the grid search to"
         f" {report['floor_check_max_abs_difference']:.1e}.",
         "",
+        f"Code: {report.get('code', report.get('commit', 'not recorded'))}.",
+        "",
         "    " + report.get("command", ".venv/bin/python bench/covariance.py"),
     ]
     return "\n".join(lines)
+
+
+def _commit() -> str:
+    import subprocess
+
+    out = subprocess.run(["git", "-C", str(REPO), "describe", "--always", "--dirty"], capture_output=True, text=True)
+    return out.stdout.strip() or "unknown"
+
+
+def reading(report: dict) -> str:
+    """The paragraph under the tables, from the numbers of this report."""
+    cov = report["coverage"]
+    raw = [c["without_floor"]["share_6dof"] for c in cov.values() if c["without_floor"].get("n")]
+    ok = [r for r in report["rows"] if r.get("success")]
+    tail = sorted(ok, key=lambda r: -float(np.linalg.norm(r["error"][:3])))[:4]
+    median = float(np.median([np.linalg.norm(r["error"][:3]) for r in ok])) if ok else float("nan")
+    worst = ", ".join(f"{r['case']} {np.linalg.norm(r['error'][:3]):.2f} m / {math.degrees(np.linalg.norm(r['error'][3:])):.2f} deg"
+                      f" ({r['num_inliers']} inliers)" for r in tail)
+    return (
+        f"Reading: without a floor the inlier model (i.i.d. residuals of the dense LGR pairs) is too certain: only"
+        f" {100 * min(raw):.0f}-{100 * max(raw):.0f} % of the errors fall inside its 95 % ellipsoid, because hundreds of"
+        " correlated inliers shrink it far below the real error. The floors carry what it cannot see (correlated"
+        " residuals, reference error: KITTI's references are ICP-refined, Ouster's the vendor's odometry, AV2's the"
+        f" dataset's ego poses). The floor is set by the tail, not the typical error: the median position error of"
+        f" the successes is {100 * median:.1f} cm, but near-misses that still pass 1 m / 2 deg reach {worst};"
+        " an isotropic floor that covers 95 % of them is an order of magnitude above the median error."
+        " Selection and report sets are different scan pairs of the same recordings (some share a scan), and each"
+        " pair appears under several offsets and two variants, so the cases are not independent; the simulated"
+        " pairs (exact ground truth) are a different domain and were not used for the choice."
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -333,7 +358,8 @@ def main(argv: list[str] | None = None) -> int:
         report = run(args)
         report["date"] = datetime.date.today().isoformat()
         report["machine"] = f"{platform.machine()}, {os.cpu_count()} CPU threads shared with other jobs"
-        report["command"] = ".venv/bin/python bench/covariance.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        report["command"] = (".venv/bin/python bench/covariance.py " + " ".join(argv if argv is not None else sys.argv[1:])).strip()
+        report["commit"] = _commit()
     text = markdown(report)
     print(json.dumps({k: v for k, v in report.items() if k != "rows"}, indent=1))
     print()
