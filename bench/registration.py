@@ -390,7 +390,7 @@ def parse_overrides(items) -> dict:
 # ---------------------------------------------------------------------------------------------
 # running
 # ---------------------------------------------------------------------------------------------
-def run_one(method, case: Case, source, target) -> dict:
+def run_one(method, case: Case, source, target, diagnose: bool = True) -> dict:
     row = {"case_id": case.case_id, "group": case.group, "variant": case.variant, "pair": case.pair,
            "offset_index": case.offset_index, "method": method.key, "n_source": len(source),
            "n_target": len(target), "error": "", "score": "", "num_inliers": "",
@@ -417,7 +417,8 @@ def run_one(method, case: Case, source, target) -> dict:
         if coarse is not None and T_gt is not None:  # the pose before the fine stage
             c_rte, c_rre = registration_errors(np.asarray(coarse), T_gt)
             row["extra"].update(coarse_rte_m=round(float(c_rte), 4), coarse_rre_deg=round(float(c_rre), 4))
-    if method.key == "ours" and T_gt is not None and out.get("T") is not None and not row["success_1m_2deg"]:
+    if diagnose and method.key == "ours" and T_gt is not None and out.get("T") is not None \
+            and not row["success_1m_2deg"]:
         try:
             row["extra"]["diagnosis"] = method.diagnose(source, target, T_gt, out["T"])
         except Exception as exc:  # diagnostics must never break the benchmark
@@ -493,7 +494,7 @@ def run_benchmark(args, cases: list[Case], csv_path: Path) -> None:
             for name in names:
                 if (case.case_id, name) in done:
                     continue
-                row = run_one(methods[name], case, source, target)
+                row = run_one(methods[name], case, source, target, diagnose=not args.no_diagnose)
                 write_row(writer, handle, row)
                 if name in ("ours", "ours_alt") and case.group != "negative":
                     tqdm.write(f"{case.case_id:55s} {name} rte {row['rte_m']:.3f} rre {row['rre_deg']:.3f} "
@@ -912,6 +913,7 @@ def describe_run(args, command: str) -> dict:
         "seed": args.seed, "quick": args.quick, "no_negatives": args.no_negatives,
         "overrides": args.overrides, "alt_overrides": args.alt_overrides, "alt_label": args.alt_label,
         "first_offset": args.first_offset, "self_pairs": args.self_pairs, "ours_label": args.ours_label,
+        "negative_variants": args.negative_variants,
         "cpu_flags": cpu_flags(),
     }
 
@@ -935,6 +937,10 @@ def main(argv=None):
     parser.add_argument("--fine-config", type=Path, default=None, metavar="FILE",
                         help="recipe whose fine stage the kiss_fine peer runs (default config/relocalization.yaml)")
     parser.add_argument("--no-negatives", action="store_true")
+    parser.add_argument("--negative-variants", default=None,
+                        help="comma-separated variants of the negative cases (default: all of --variants)")
+    parser.add_argument("--no-diagnose", action="store_true",
+                        help="skip the untimed failure attribution of ours (saves a describe per failure)")
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--out", type=Path, default=None,
                         help="markdown file whose registration section is rewritten "
@@ -1010,7 +1016,7 @@ def main(argv=None):
         # Report what the CSV's run was, not this re-report's defaults.
         run_meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
         for key in ("offsets_per_pair", "variants", "methods", "seed", "quick", "no_negatives", "overrides",
-                    "alt_overrides", "alt_label", "first_offset", "self_pairs", "ours_label"):
+                    "alt_overrides", "alt_label", "first_offset", "self_pairs", "ours_label", "negative_variants"):
             if key in run_meta:
                 setattr(args, key, run_meta[key])
     else:
@@ -1028,6 +1034,9 @@ def main(argv=None):
         METHOD_LABELS["ours"] = f"CVSD-Reg (checkpoint {checkpoint})"
     cases = build_cases(args.data, args.offsets_per_pair, args.variants, args.seed, args.quick,
                         not args.no_negatives, args.first_offset, getattr(args, "self_pairs", False))
+    if getattr(args, "negative_variants", None):
+        keep = set(args.negative_variants.split(","))
+        cases = [c for c in cases if c.group != "negative" or c.variant in keep]
     if args.from_csv:
         rows = read_rows(args.from_csv)
     else:

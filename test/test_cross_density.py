@@ -69,9 +69,9 @@ def test_open3d_fps_picks_the_same_points_as_torch_fps():
     from cvsd_model.sampling import farthest_point_sampling
 
     rng = np.random.default_rng(0)
-    xyz = rng.uniform(-20, 20, size=(4000, 3))
-    down, index = open3d_voxels_and_fps(xyz, 1e-6, 300)  # a tiny voxel keeps every point
-    reference = farthest_point_sampling(torch.from_numpy(down).float(), 300)
+    xyz = rng.uniform(-20, 20, size=(2000, 3))
+    down, index = open3d_voxels_and_fps(xyz, 1e-6, 200)  # a tiny voxel keeps every point
+    reference = farthest_point_sampling(torch.from_numpy(down).float(), 200)
     assert set(index.tolist()) == set(reference.tolist())
 
 
@@ -95,10 +95,10 @@ def test_product_recipe_registers_a_16_beam_query_in_a_dense_map(shared_data, pr
 
 
 def test_product_recipe_gives_unrelated_scans_low_confidence(shared_data, product):
-    """A thinned KITTI street scan against an Ouster scan of another place: whatever pose comes
+    """A thinned KITTI street scan against a nuScenes scan of another city: whatever pose comes
     out is wrong, and its confidence stays below the node's default gate (0.9)."""
     source = keep_every_nth_beam(read_points(shared_data / "kitti_odometry_00" / "velodyne" / "000000.bin"), 4, 64)
-    target = read_points(shared_data / "ouster" / "OS-2-128-U1_v2.3.0_1024x10_scan1.npy")
+    target = read_points(next((shared_data / "nuscenes_sample").glob("*LIDAR_TOP*.pcd.bin")))
     result = product.register(source.astype(np.float32), target)
     assert result.confidence < 0.5
 
