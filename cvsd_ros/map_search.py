@@ -5,28 +5,29 @@ LGR) costs a fraction of a second; a 1 km x 1 km map has hundreds of overlapping
 screen scores every submap from the descriptors both sides already have (the query is
 described once, the submaps when the map was prepared) and keeps the `keep` best.
 
-Score of a submap (`method="consistency"`, the default), batched over submaps in torch:
+Two scores, batched over submaps in torch. Both start the same way: a spread subset of the
+query's superpoints (`query_points` rows, evenly strided; FPS order makes any stride well spread)
+is matched to each submap's superpoints by cosine similarity: each query row's nearest submap
+feature, and whether the pair is mutual (the submap row's nearest query row is that one).
 
-1. A spread subset of the query's superpoints (`query_points` rows, evenly strided; FPS order
-   makes any stride well spread) is matched to the submap's superpoints by cosine similarity:
-   each query row's nearest submap feature, and whether the pair is mutual (the submap row's
-   nearest query row is that one).
-2. The `top_matches` mutual pairs with the highest similarity are kept.
-3. Geometric agreement of those pairs, which needs no pose: a rigid motion keeps distances, so
-   two true pairs (p_i, q_i), (p_j, q_j) have |p_i - p_j| = |q_i - q_j| up to the superpoints'
-   placement noise. Pairs (i, j) agreeing within `consistency_m` are counted, and the score
-   is the largest count of pairs agreeing with one anchor pair (plus one for the anchor).
-   Pairs closer than `min_pair_distance_m` on the query side are not counted: neighbouring
-   superpoints agree with any anchor near them and would say nothing about the pose.
+- `method="consistency"` (the default): the `top_matches` most similar mutual pairs are checked
+  for geometric agreement, which needs no pose: a rigid motion keeps distances, so two true
+  pairs (p_i, q_i), (p_j, q_j) have |p_i - p_j| = |q_i - q_j| up to the superpoints' placement
+  noise. The score is the largest number of pairs agreeing within `consistency_m` with one
+  anchor pair (plus the anchor); pairs closer than `min_pair_distance_m` on the query side are
+  not counted (neighbours agree with any anchor near them and say nothing about the pose).
+- `method="mutual"`: the number of mutual pairs with similarity >= `min_similarity`: descriptor
+  agreement alone.
 
-On the wrong submap the kept matches are mostly unrelated, and random pairs rarely agree in
-length; on the right one a large share of them do. `method="mutual"` scores by the number of
-mutual pairs above `min_similarity` alone (descriptor agreement without geometry; kept for
-comparison, see docs/benchmarks.md, Large maps). Both are rotation invariant, so the query's
+On a real KITTI scan cut into tiles (test/test_map_search.py), queries cut from a tile rank it
+first with `consistency`; `mutual` does not (FPFH's mutual counts are nearly equal across tiles).
+Where most superpoint matches are wrong, as for FPFH against the aggregated map of the simulated
+town in docs/benchmarks.md (Large maps), the length check counts noise and neither ranks the true
+submap reliably; there registration fails too. Both are rotation invariant, so the query's
 heading does not matter.
 
-Cost: one (m x n) similarity per submap, i.e. submaps x m x n x D multiply-adds (576 submaps x
-256 x 2048 x 33 FPFH bins ~ 10 GFLOP), in chunks of `chunk_size` submaps to bound memory, and
+Cost: one (m x n) similarity per submap, i.e. submaps x m x n x D multiply-adds (156 submaps x
+256 x 1024 x 33 FPFH bins ~ 1.3 GFLOP), in chunks of `chunk_size` submaps to bound memory, and
 a (top_matches x top_matches) distance check per submap. `ScreeningIndex` stacks the submaps'
 features and superpoints once per map, so a query pays only the products.
 """
@@ -49,7 +50,7 @@ METHODS = ("consistency", "mutual")
 class ScreeningConfig:
     """How submaps are screened (see the module docstring).
 
-    method:          consistency (mutual pairs that agree in length with one anchor pair) |
+    method:          consistency (mutual pairs that agree in length with one anchor pair; the default) |
                      mutual (count of mutual pairs with similarity >= min_similarity)
     query_points:    query superpoints matched against every submap (an evenly strided subset;
                      all of them when the query has fewer)
@@ -61,7 +62,7 @@ class ScreeningConfig:
     """
 
     method: str = "consistency"
-    query_points: int = 512
+    query_points: int = 256
     top_matches: int = 128
     consistency_m: float = 1.0
     min_pair_distance_m: float = 3.0
@@ -147,7 +148,7 @@ def score_submaps(query: Descriptors, index: ScreeningIndex, rows: torch.Tensor 
         for start in range(0, len(rows), config.chunk_size):
             chunk = rows[start:start + config.chunk_size].to(index.device)
             feats, pts, valid = index.features[chunk], index.points[chunk], index.valid[chunk]
-            sim = torch.einsum("md,bnd->bmn", q_feat, feats)            # (B, m, n)
+            sim = torch.matmul(feats, q_feat.T).transpose(1, 2)          # (B, m, n), one batched GEMM
             sim = sim.masked_fill(~valid[:, None, :], -2.0)
             best_sim, best_col = sim.max(dim=2)                          # (B, m) query -> submap
             best_row = sim.argmax(dim=1)                                 # (B, n) submap -> query

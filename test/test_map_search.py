@@ -63,7 +63,7 @@ def test_consistency_score_ignores_features_without_geometry():
     shuffled = Descriptors(true.points[torch.randperm(len(true), generator=torch.Generator().manual_seed(1))],
                            true.features, len(true))
     index = ScreeningIndex([_submap(0, true), _submap(1, shuffled)])
-    scores = score_submaps(query, index)
+    scores = score_submaps(query, index, config=ScreeningConfig(method="consistency"))
     assert scores[0] > 4 * scores[1], scores
     mutual = score_submaps(query, index, config=ScreeningConfig(method="mutual", min_similarity=0.95))
     assert mutual[0] == mutual[1]  # descriptor agreement alone cannot tell them apart
@@ -137,5 +137,5 @@ def test_real_kitti_scan_tiles_query_cut_from_a_tile_ranks_it_first(shared_data)
         moved = inner.copy()
         moved[:, :3] = inner[:, :3] @ R.T + rng.uniform(-5, 5, 3)
         query = reg.describe(moved)
-        ranked = rank_submaps(query, tiles, keep=len(tiles), index=index)
+        ranked = rank_submaps(query, tiles, keep=len(tiles), index=index)   # the default: consistency
         assert ranked[0][0] is tile, [(t.index, s) for t, s in ranked[:4]] + [("want", tile.index)]
