@@ -360,6 +360,524 @@ def memory_reading(s: dict, duration_s: float) -> str:
             f" ({s['rss_slope_mb_per_min']:+.1f} MB/min).")
 
 
+# ---------------------------------------------------------------------------------------------
+# Large maps (issue 12, item 7): a simulated 1 km x 1 km town, hundreds of submaps
+# ---------------------------------------------------------------------------------------------
+# The node's submap layout (config/register_node.yaml) at a 0.5 m map voxel (the node's default is
+# 0.2 m), and the reduced recipe the relocalizer tests use (FAST_RECIPE: 0.5 m FPFH voxel, 1024
+# superpoints, 3000 hypotheses), so that describing the map once fits on two shared cores.
+LARGE_MAP_SETTINGS = {"voxel_size": 0.5, "submap_size": 100.0, "submap_overlap": 60.0, "min_submap_points": 500}
+LARGE_RECIPE = dict(FAST_RECIPE)
+LARGE_DATA_VERSION = 2
+
+
+def street_drive(scene, spacing_m: float, lateral_m: float = 1.5) -> np.ndarray:
+    """Map-drive poses along every street of the scene, one every `spacing_m`, alternately
+    `lateral_m` left and right of the centre line, heading along the street."""
+    import math
+
+    poses = []
+    for x0, y0, x1, y1 in scene.street_segments:
+        length = math.hypot(x1 - x0, y1 - y0)
+        d = np.array([x1 - x0, y1 - y0]) / length
+        n = np.array([-d[1], d[0]])
+        c, s = d
+        for k, along in enumerate(np.arange(spacing_m / 2, length - spacing_m / 2, spacing_m)):
+            T = np.eye(4)
+            T[:2, :2] = [[c, -s], [s, c]]
+            T[:2, 3] = np.array([x0, y0]) + along * d + (lateral_m if k % 2 else -lateral_m) * n
+            T[2, 3] = 1.8
+            poses.append(T)
+    return np.array(poses)
+
+
+def crop_query(map_points: np.ndarray, T_map_sensor: np.ndarray, radius: float, rng) -> np.ndarray:
+    """A query cut from the map: map points within `radius` (XY) of the sensor, in the sensor
+    frame, with 2 cm noise (the rule of test_relocalizer's crops; dropping points of a voxelised
+    map would thin its voxel grid, which a live scan's voxelisation does not)."""
+    near = map_points[np.linalg.norm(map_points[:, :2] - T_map_sensor[:2, 3], axis=1) < radius]
+    local = (near[:, :3].astype(np.float64) - T_map_sensor[:3, 3]) @ T_map_sensor[:3, :3]
+    local += rng.normal(0.0, 0.02, local.shape)
+    return np.c_[local, near[:, 3]].astype(np.float32)
+
+
+def make_query(kind: str, scene, lidar, map_points, T, seed: int, radius: float) -> np.ndarray:
+    from cvsd_model.sim import simulate_scan
+
+    rng = np.random.default_rng(seed)
+    if kind == "crop":
+        return crop_query(map_points, T, radius, rng)
+    scan = simulate_scan(scene, lidar, T, seed=seed)
+    return scan[np.linalg.norm(scan[:, :2], axis=1) < radius]
+
+
+def large_map_data(args) -> dict:
+    """The town, its map and the queries; cached as .npz under --cache-dir/bench (seeded, so the
+    same arguments give the same arrays)."""
+    import math
+
+    from tqdm import tqdm
+
+    from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene
+
+    name = (f"town{args.town_seed}_{args.size_m:g}m_q{args.queries}x{args.query_kind}_t{args.tracks}x{args.track_steps}"
+            f"_v{LARGE_DATA_VERSION}.npz")
+    path = args.cache_dir / "bench" / name
+    if path.is_file():
+        data = dict(np.load(path))
+        data["cached_path"] = str(path)
+        return data
+    t0 = time.perf_counter()
+    print(f"building the {args.size_m:g} m town (seed {args.town_seed}) ...", flush=True)
+    scene = make_urban_scene(seed=args.town_seed, size_m=args.size_m)
+    drive = street_drive(scene, spacing_m=20.0)
+    map_lidar = SpinningLidar(beams=32, horizontal_resolution_deg=0.4, max_range=50.0)
+    clouds = []
+    for start in tqdm(range(0, len(drive), 100), desc="map scans (x100)", unit="batch"):
+        clouds.append(make_map(scene, drive[start:start + 100], map_lidar, voxel_size=0.5, seed=start))
+    from cvsd_model.sim.scenes import voxel_downsample_with_intensity
+
+    map_points = voxel_downsample_with_intensity(np.concatenate(clouds), 0.5)
+    query_lidar = SpinningLidar(beams=32, max_range=50.0)
+    poses = scene.random_sensor_poses(args.queries, seed=args.town_seed + 1)
+    queries = [make_query(args.query_kind, scene, query_lidar, map_points, T, 10_000 + k, 30.0)
+               for k, T in enumerate(poses)]
+    # Tracks: a start pose, then steps of 3 m along the heading; odometry drifts 1 % in distance
+    # and 0.2 deg of yaw per step (seeded).
+    rng = np.random.default_rng(args.town_seed + 2)
+    starts = scene.random_sensor_poses(args.tracks, seed=args.town_seed + 3)
+    track_true, track_odom, track_points = [], [], []
+    for j, T0 in enumerate(starts):
+        T_odom = np.eye(4)
+        for k in range(args.track_steps):
+            T = T0 @ np.linalg.matrix_power(_step(3.0, 0.0), k)
+            if k:
+                yaw = math.radians(rng.normal(0.0, 0.2))
+                T_odom = T_odom @ _step(3.0 * (1 + rng.normal(0.0, 0.01)), yaw)
+            track_true.append(T)
+            track_odom.append(T_odom.copy())
+            track_points.append(make_query(args.query_kind, scene, query_lidar, map_points, T,
+                                           20_000 + 100 * j + k, 30.0))
+    data = {"map_points": map_points, "drive": drive, "query_poses": poses,
+            "query_sizes": np.array([len(q) for q in queries]), "query_points": np.concatenate(queries),
+            "track_true": np.array(track_true), "track_odom": np.array(track_odom),
+            "track_sizes": np.array([len(q) for q in track_points]),
+            "track_points": np.concatenate(track_points), "seconds": np.array(time.perf_counter() - t0)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **data)
+    os.replace(tmp, path)
+    data["cached_path"] = ""
+    return data
+
+
+def _step(distance: float, yaw: float) -> np.ndarray:
+    import math
+
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    T[0, 3] = distance
+    return T
+
+
+def _split(points: np.ndarray, sizes: np.ndarray) -> list[np.ndarray]:
+    return np.split(points, np.cumsum(sizes)[:-1])
+
+
+def _errors(T_est, T_true) -> tuple[float, float]:
+    from cvsd_model.eval.metrics import registration_errors
+
+    return registration_errors(T_est, T_true)
+
+
+def _progress_registrator():
+    from cvsd_model.registration import Registrator
+
+    class ProgressRegistrator(Registrator):
+        """The Registrator, ticking a progress bar per describe while a map is prepared."""
+
+        progress = None
+
+        def describe(self, points):
+            out = super().describe(points)
+            if self.progress is not None:
+                self.progress.update(1)
+            return out
+
+    return ProgressRegistrator
+
+
+def _ProgressRegistrator(**overrides):
+    return _progress_registrator()(**overrides)
+
+
+def _best_of(candidates, threshold: float):
+    """The relocalizer's choice among registered candidates (global search: all agree)."""
+    return max(candidates, key=lambda c: (c.confidence >= threshold and c.agrees, c.confidence, c.num_inliers))
+
+
+def large_map_run(args) -> dict:
+    import torch
+    from tqdm import tqdm
+
+    torch.set_num_threads(args.threads)
+    from cvsd_model.registration import Registrator
+    from cvsd_ros.map_cache import MapCache
+    from dataclasses import replace
+
+    from cvsd_ros.map_search import METHODS, ScreeningConfig, ScreeningIndex, score_submaps
+    from cvsd_ros.relocalizer import MapSettings, QueryJob, Relocalizer, map_fingerprint
+    from cvsd_ros.tracking import SearchSettings
+
+    data = large_map_data(args)
+    map_points = data["map_points"]
+    settings = MapSettings(**LARGE_MAP_SETTINGS)
+    registrator = _ProgressRegistrator(**LARGE_RECIPE)
+    cache = MapCache(args.cache_dir / "maps", log=lambda m: print(m, flush=True))
+    reloc = Relocalizer(registrator, settings, min_confidence=args.min_confidence, screen_keep=args.keep,
+                        search=SearchSettings(), map_cache=cache)
+    report: dict = {"settings": LARGE_MAP_SETTINGS, "recipe": LARGE_RECIPE, "keep": args.keep,
+                    "min_confidence": args.min_confidence, "query_kind": args.query_kind, "threads": args.threads,
+                    "size_m": args.size_m, "town_seed": args.town_seed, "map_points": int(len(map_points)),
+                    "data_seconds": float(data["seconds"]), "data_cached": bool(data["cached_path"])}
+    print(f"map: {len(map_points)} points; preparing (cache {args.cache_dir / 'maps'}) ...", flush=True)
+    t0 = time.perf_counter()
+    registrator.progress = tqdm(desc="describe submaps", unit="submap")
+    prepared = reloc.load_map(map_points, "large-map")
+    registrator.progress.close()
+    registrator.progress = None
+    report["prepare_seconds"] = time.perf_counter() - t0
+    report["cache_hit"] = bool(reloc.stats().map_cache_hits)
+    report["cache_reason"] = cache.last_reason
+    report["describe_seconds"] = prepared.describe_seconds   # of the run that described it
+    report["submaps"] = len(prepared.submaps)
+    report["map_points_after_voxel"] = prepared.num_points
+    key = None
+    from cvsd_ros.map_cache import cache_key
+
+    key = cache_key(map_fingerprint(map_points, settings), registrator)
+    entry = cache.path(key)
+    report["cache_entry_mb"] = sum(f.stat().st_size for f in entry.iterdir()) / 1e6 if entry.is_dir() else None
+    t0 = time.perf_counter()
+    again = cache.load(key)
+    report["cache_load_seconds"] = time.perf_counter() - t0 if again is not None else None
+    del again
+    if args.prepare_only:
+        return report
+
+    screening = ScreeningConfig()
+    index = ScreeningIndex(prepared.submaps)
+    queries = _split(data["query_points"], data["query_sizes"])
+    poses = data["query_poses"]
+    rows = []
+    for k, (points, T_true) in enumerate(tqdm(list(zip(queries, poses)), desc="global", unit="query")):
+        reloc.set_hint(None)
+        reloc.screen_keep = args.keep
+        loc = reloc.localize(QueryJob(points=points))
+        rte, rre = _errors(loc.T_map_base, T_true)
+        row = {"query": k, "points": int(len(points)), "seconds": loc.registration_seconds,
+               "rte_m": rte, "rre_deg": rre, "success": bool(rte <= 1.0 and rre <= 2.0),
+               "confidence": loc.confidence, "accepted": loc.accepted, "submap": loc.submap_index,
+               "searched": loc.submaps_searched, "screened": loc.submaps_screened}
+        # Not timed: the full screening order, and where the submaps holding the true position
+        # rank in it (the query is described again: describe is deterministic).
+        desc = registrator.describe(points)
+        x, y = T_true[0, 3], T_true[1, 3]
+        holding = [s.index for s in prepared.submaps if s.distance_xy(x, y) == 0.0]
+        row["true_submaps"] = len(holding)
+        row["true_rank_by_method"] = {}
+        for method in METHODS:   # the default's order is the one the relocalizer used
+            config = replace(screening, method=method)
+            t1 = time.perf_counter()
+            scores = score_submaps(desc, index, config=config)
+            seconds = time.perf_counter() - t1
+            method_order = sorted(range(len(prepared.submaps)), key=lambda i: (-float(scores[i]), i))
+            ranks = {prepared.submaps[i].index: r for r, i in enumerate(method_order)}
+            row["true_rank_by_method"][method] = min(ranks[i] for i in holding) + 1 if holding else None
+            if method == screening.method:
+                row["screen_all_seconds"] = seconds
+                order, rank_of = method_order, ranks
+        row["true_rank"] = row["true_rank_by_method"][screening.method]
+        if k < args.exhaustive:
+            reloc.set_hint(None)
+            reloc.screen_keep = 0
+            full = reloc.localize(QueryJob(points=points))
+            erte, erre = _errors(full.T_map_base, T_true)
+            row.update({"exhaustive_seconds": full.registration_seconds, "exhaustive_rte_m": erte,
+                        "exhaustive_rre_deg": erre, "exhaustive_success": bool(erte <= 1.0 and erre <= 2.0),
+                        "exhaustive_submap": full.submap_index, "exhaustive_searched": full.submaps_searched,
+                        "exhaustive_winner_rank": rank_of[full.submap_index] + 1})
+            by_index = {c.submap_index: c for c in full.candidates}
+            curve = {}
+            for keep in (1, 2, 3, 5, 10, 20):
+                chosen = [by_index[prepared.submaps[i].index] for i in order[:keep]
+                          if prepared.submaps[i].index in by_index]
+                if chosen:
+                    best = _best_of(chosen, args.min_confidence)
+                    r1, r2 = _errors(best.T_map_base, T_true)
+                    curve[str(keep)] = bool(r1 <= 1.0 and r2 <= 2.0)
+                else:
+                    curve[str(keep)] = False
+            row["success_at_keep"] = curve
+        rows.append(row)
+    report["global"] = rows
+
+    # -- tracking with odometry -----------------------------------------------------------------
+    reloc.screen_keep = args.keep
+    track_points = _split(data["track_points"], data["track_sizes"])
+    tracks = []
+    steps = args.track_steps
+    for j in tqdm(range(args.tracks), desc="tracks", unit="track"):
+        reloc.set_hint(None)
+        for k in range(steps):
+            i = j * steps + k
+            loc = reloc.localize(QueryJob(points=track_points[i], T_odom_base=data["track_odom"][i]))
+            rte, rre = _errors(loc.T_map_base, data["track_true"][i])
+            tracks.append({"track": j, "step": k, "search": loc.search.reason, "seconds": loc.registration_seconds,
+                           "screened": loc.submaps_screened, "searched": loc.submaps_searched,
+                           "rte_m": rte, "rre_deg": rre, "success": bool(rte <= 1.0 and rre <= 2.0),
+                           "accepted": loc.accepted, "verdict": loc.verdict})
+    report["tracking"] = tracks
+    return report
+
+
+def screening_scaling(args) -> dict:
+    """Screening time at the submap count of a bigger town: the town's map is split with the same
+    settings (its submaps counted, not described), and every submap gets random unit descriptors
+    of the recipe's shape (superpoints x FPFH bins), so the timing is the screen's arithmetic at
+    that size; its ranking means nothing here."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from cvsd_model.descriptors.base import Descriptors
+    from cvsd_ros.map_search import ScreeningConfig, ScreeningIndex, score_submaps
+    from cvsd_ros.relocalizer import MapSettings, split_into_submaps
+
+    # Any cached data of that town will do: the map does not depend on the queries (data versions 1
+    # and 2 differ only in the crop rule of the queries).
+    found = sorted((args.cache_dir / "bench").glob(f"town{args.town_seed}_{args.scaling_size_m:g}m_*_v*.npz"))
+    if found:
+        data = {"map_points": np.load(found[0])["map_points"]}
+    else:
+        data = large_map_data(argparse.Namespace(**{**vars(args), "size_m": args.scaling_size_m}))
+    settings = MapSettings(**LARGE_MAP_SETTINGS)
+    t0 = time.perf_counter()
+    submaps = split_into_submaps(settings_voxel(data["map_points"], settings), settings)
+    split_seconds = time.perf_counter() - t0
+    g = torch.Generator().manual_seed(0)
+    m, dim = int(LARGE_RECIPE["matching.num_superpoints"]), 33
+    for s in submaps:
+        s.descriptors = Descriptors(torch.rand(m, 3, generator=g) * 100,
+                                    torch.nn.functional.normalize(torch.rand(m, dim, generator=g), dim=1), m)
+    t0 = time.perf_counter()
+    index = ScreeningIndex(submaps)
+    index_seconds = time.perf_counter() - t0
+    query = Descriptors(torch.rand(m, 3, generator=g) * 60, torch.nn.functional.normalize(torch.rand(m, dim, generator=g), dim=1), m)
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        score_submaps(query, index, config=ScreeningConfig())
+        times.append(time.perf_counter() - t0)
+    return {"size_m": args.scaling_size_m, "submaps": len(submaps), "split_seconds": split_seconds,
+            "index_seconds": index_seconds, "screen_seconds": times, "map_points": int(len(data["map_points"]))}
+
+
+def settings_voxel(points, settings):
+    from cvsd_ros.relocalizer import voxel_downsample
+
+    return voxel_downsample(points, settings.voxel_size)
+
+
+def large_map_markdown(report: dict) -> str:
+    g = report.get("global", [])
+    t = [r for r in report.get("tracking", []) if r["search"] == "tracking"]
+    ex = [r for r in g if "exhaustive_success" in r]
+    sec = [r["seconds"] for r in g]
+    lines = [
+        f"`bench/node.py --large-map` ({report['date']}, {report['machine']}; {report['cpu_flags']}). Relocalizer"
+        " level (cvsd_ros.relocalizer.Relocalizer with cvsd_ros.map_search screening and cvsd_ros.map_cache), the"
+        " code register_node runs; FPFH descriptors through this project's pose pipeline, not CVSD-Reg."
+        f" torch and Open3D on {report['threads']} thread(s), the machine's 2 cores shared with other jobs"
+        f" (load average {report['load_average'][0]:.1f} -> {report['load_average'][1]:.1f}), so times are upper"
+        " bounds of an idle machine and compare only within this run.",
+        "",
+        f"Map: a simulated {report['size_m']:g} m x {report['size_m']:g} m town (cvsd_model.sim, seed"
+        f" {report['town_seed']}), mapped by 32-beam scans every 20 m along every street (50 m range), voxelised to"
+        f" 0.5 m: {report['map_points']:,} points; submaps of the node's layout ({report['settings']['submap_size']:g} m,"
+        f" overlap {report['settings']['submap_overlap']:g} m) at a {report['settings']['voxel_size']:g} m map voxel"
+        f" (the node's default is 0.2 m): **{report['submaps']} submaps**. Recipe: the paper's pipeline with"
+        f" `{json.dumps(report['recipe'])}` (test_relocalizer's reduced recipe; the paper's would describe each"
+        " submap several times slower).",
+        "",
+        "| map preparation | value |",
+        "|---|---:|",
+        f"| describe every submap (first run, cache miss) | {report['describe_seconds']:.0f} s |",
+        f"| read the prepared map from the cache (safetensors + JSON, {report['cache_entry_mb']:.0f} MB) |"
+        f" {report['cache_load_seconds']:.1f} s |",
+        f"| this run found it in the cache | {'yes' if report['cache_hit'] else 'no (' + report['cache_reason'] + ')'} |",
+        "",
+    ]
+    if g:
+        ranks = [r["true_rank"] for r in g if r["true_rank"] is not None]
+        lines += [
+            f"Queries: {len(g)} seeded random street poses, each a {report['query_kind']} query"
+            + (" (map points within 30 m of the sensor, in the sensor frame, 2 cm noise: the rule of"
+               " test_relocalizer's crops)" if report["query_kind"] == "crop" else "")
+            + f"; success = 1 m / 2 deg; screen_keep = {report['keep']}.",
+            "",
+            "| global relocalization, no prior | value |",
+            "|---|---:|",
+            f"| success, screened (keep {report['keep']}) | {sum(r['success'] for r in g)} / {len(g)} |",
+            f"| time per query, screened: median / max (describe + screen all + register {report['keep']}) |"
+            f" {np.median(sec):.2f} / {max(sec):.2f} s |",
+            f"| screening alone (all {report['submaps']} submaps): median | {np.median([r['screen_all_seconds'] for r in g]):.2f} s |",
+            f"| rank of the best submap holding the true position: median / worst (of {report['submaps']}) |"
+            f" {np.median(ranks):.0f} / {max(ranks)} |",
+            f"| true position's submap ranked first | {sum(r == 1 for r in ranks)} / {len(ranks)} |",
+        ]
+        if "true_rank_by_method" in g[0]:
+            for method in g[0]["true_rank_by_method"]:
+                mr = [r["true_rank_by_method"][method] for r in g if r["true_rank_by_method"][method] is not None]
+                lines.append(f"| rank of the true submap with screening method `{method}`: median / worst / first |"
+                             f" {np.median(mr):.0f} / {max(mr)} / {sum(r == 1 for r in mr)} of {len(mr)} |")
+        if ex:
+            lines += [
+                f"| exhaustive (register against all {report['submaps']}), first {len(ex)} queries: success |"
+                f" {sum(r['exhaustive_success'] for r in ex)} / {len(ex)} |",
+                f"| screened, the same {len(ex)} queries: success | {sum(r['success'] for r in ex)} / {len(ex)} |",
+                f"| exhaustive time per query: median | {np.median([r['exhaustive_seconds'] for r in ex]):.0f} s |",
+                f"| rank (in the screening order) of the submap the exhaustive search chose: median / worst |"
+                f" {np.median([r['exhaustive_winner_rank'] for r in ex]):.0f} /"
+                f" {max(r['exhaustive_winner_rank'] for r in ex)} |",
+                "| success when registering only the screen's best K (from the exhaustive run's per-submap results),"
+                " K = " + ", ".join(ex[0]["success_at_keep"]) + " | "
+                + ", ".join(str(sum(r["success_at_keep"][k] for r in ex)) for k in ex[0]["success_at_keep"])
+                + f" of {len(ex)} |",
+            ]
+    if t:
+        ts = [r["seconds"] for r in t]
+        lines += [
+            "",
+            f"Tracking with odometry: {report['tracks']} tracks of {report['track_steps']} queries 3 m apart (odometry"
+            " with 1 % distance and 0.2 deg/step yaw drift); the first query of each track is global, the others"
+            " are searched within the node's tracking_radius (30 m) of the pose odometry predicts from the last"
+            " fix, screened to screen_keep when more submaps lie there.",
+            "",
+            "| tracking | value |",
+            "|---|---:|",
+            f"| tracked queries: success / accepted | {sum(r['success'] for r in t)} / {sum(r['accepted'] for r in t)}"
+            f" of {len(t)} |",
+            f"| submaps in the search region: median (screened to {report['keep']}) |"
+            f" {np.median([r['screened'] for r in t]):.0f} |",
+            f"| time per tracked query: median / max | {np.median(ts):.2f} / {max(ts):.2f} s |",
+        ]
+    lines += ["", large_map_reading(report)]
+    sc = report.get("scaling")
+    if sc:
+        lines += [
+            "",
+            f"Screening at the size of a {sc['size_m']:g} m x {sc['size_m']:g} m town (same generator, settings and"
+            f" recipe; {sc['map_points']:,} map points): **{sc['submaps']} submaps**. Describing them was not"
+            f" affordable in this session (at this run's {report['describe_seconds'] / report['submaps']:.1f} s per"
+            f" submap, about {sc['submaps'] * report['describe_seconds'] / report['submaps'] / 60:.0f} min), so this"
+            " measures only the screen's arithmetic, on random descriptors of the recipe's shape: median"
+            f" {np.median(sc['screen_seconds']):.2f} s to score all {sc['submaps']} (stacking the index once per map:"
+            f" {sc['index_seconds']:.1f} s). Registration work does not grow with the map: screen_keep submaps.",
+        ]
+    lines += ["", f"Code: commit {report.get('commit', '?')} with this bench and cvsd_ros/map_search.py as committed"
+              " after it.", "", "    " + report.get("command", ".venv/bin/python bench/node.py --large-map")]
+    if sc:
+        lines += ["    " + sc.get("command", "")]
+    return "\n".join(lines)
+
+
+def large_map_reading(report: dict) -> str:
+    """The verdict on the issue's targets, from this report's numbers."""
+    g = report.get("global", [])
+    ex = [r for r in g if "exhaustive_success" in r]
+    t = [r for r in report.get("tracking", []) if r["search"] == "tracking"]
+    if not g:
+        return ""
+    median = float(np.median([r["seconds"] for r in g]))
+    parts = [f"Against the targets of issue 12: global relocalization took {median:.2f} s per query (median;"
+             f" {'under' if median < 3 else 'over'} 3 s)"]
+    if ex:
+        s_screen = sum(r["success"] for r in ex)
+        s_full = sum(r["exhaustive_success"] for r in ex)
+        verdict = ("screening kept the success rate of registering against every submap" if s_screen >= s_full else
+                   "screening did NOT keep the success rate of registering against every submap")
+        parts.append(f"{verdict} ({s_screen} vs {s_full} of {len(ex)} queries; {sum(r['success'] for r in g)} of"
+                     f" {len(g)} screened in all): the submap the exhaustive search chose ranked"
+                     f" {np.median([r['exhaustive_winner_rank'] for r in ex]):.0f}th (median) in the screening order,"
+                     " so a small screen_keep misses it, and the submaps holding the true position rank"
+                     f" {np.median([r['true_rank'] for r in g if r['true_rank']]):.0f}th (median). With FPFH against"
+                     " this aggregated map the descriptor agreement the screen measures does not single out the"
+                     " right place (neither score does; see the per-method rows)")
+    if t:
+        tm = float(np.median([r["seconds"] for r in t]))
+        parts.append(f"tracking with odometry took {tm:.2f} s per query (median; {'under' if tm < 1 else 'over'}"
+                     " 1 s): describing the query and registering screen_keep submaps, under the load of a shared"
+                     " machine")
+    return "; ".join(parts) + "."
+
+
+def cpu_flags() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "CPU flags unknown"
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags |= set(line.split(":", 1)[1].split())
+    wanted = [f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return "CPU flags: " + (", ".join(wanted) if wanted else "none of avx512f / avx512_bf16 / amx_bf16")
+
+
+def large_map_main(args) -> int:
+    if args.from_json:
+        report = json.loads(args.from_json.read_text())
+        text = large_map_markdown(report)
+        print(text)
+        if not args.no_write:
+            write_markdown_section(args.out, "large-maps", "Large maps", text)
+            print(f"\nwrote the Large maps section of {args.out}")
+        return 0
+    if args.screen_scaling:
+        scaling = screening_scaling(args)
+        scaling["command"] = ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
+        scaling["load_average"] = os.getloadavg()[0]
+        print(json.dumps(scaling, indent=1))
+        if args.large_json.is_file() and not args.no_write:
+            report = json.loads(args.large_json.read_text())
+            report["scaling"] = scaling
+            args.large_json.write_text(json.dumps(report, indent=1) + "\n")
+            write_markdown_section(args.out, "large-maps", "Large maps", large_map_markdown(report))
+            print(f"added to {args.large_json} and the Large maps section of {args.out}")
+        return 0
+    load_before = os.getloadavg()[0]
+    report = large_map_run(args)
+    report["load_average"] = [load_before, os.getloadavg()[0]]
+    report["date"] = datetime.date.today().isoformat()
+    report["machine"] = f"{platform.machine()}, {os.cpu_count()} CPU threads, no GPU used"
+    report["cpu_flags"] = cpu_flags()
+    report["tracks"], report["track_steps"] = args.tracks, args.track_steps
+    report["command"] = ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
+    report["commit"] = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                      text=True).stdout.strip()
+    print(json.dumps({k: v for k, v in report.items() if k not in ("global", "tracking")}, indent=1))
+    if args.prepare_only:
+        return 0
+    text = large_map_markdown(report)
+    print(text)
+    if not args.no_write:
+        args.large_json.parent.mkdir(parents=True, exist_ok=True)
+        args.large_json.write_text(json.dumps(report, indent=1) + "\n")
+        write_markdown_section(args.out, "large-maps", "Large maps", text)
+        print(f"\nwrote the Large maps section of {args.out} and {args.large_json}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -372,7 +890,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=REPO / "bench" / "results" / "node.json")
     parser.add_argument("--no-write", action="store_true", help="print only; leave docs and results alone")
     parser.add_argument("--from-json", type=Path, help="re-render the Node section from a saved report")
+    large = parser.add_argument_group("large map (--large-map: the relocalizer on a simulated 1 km town)")
+    large.add_argument("--large-map", action="store_true", help="run the large-map bench instead of the node phases")
+    large.add_argument("--size-m", type=float, default=500.0)
+    large.add_argument("--town-seed", type=int, default=7)
+    large.add_argument("--queries", type=int, default=12, help="global queries (default 12)")
+    large.add_argument("--exhaustive", type=int, default=4,
+                       help="of those, how many are also registered against every submap (default 4)")
+    large.add_argument("--keep", type=int, default=3, help="screen_keep: submaps registered after screening")
+    large.add_argument("--tracks", type=int, default=3)
+    large.add_argument("--track-steps", type=int, default=4)
+    large.add_argument("--query-kind", choices=("crop", "scan"), default="crop")
+    large.add_argument("--min-confidence", type=float, default=0.9)
+    large.add_argument("--threads", type=int, default=1,
+                       help="torch / Open3D threads (1: on two shared cores, more threads were slower)")
+    large.add_argument("--cache-dir", type=Path, default=Path.home() / ".cache" / "cvsd_ros",
+                       help="maps/ (the MapCache) and bench/ (the simulated data) live here")
+    large.add_argument("--prepare-only", action="store_true", help="build the data and the map cache, then stop")
+    large.add_argument("--screen-scaling", action="store_true",
+                       help="time the screen at the submap count of a --scaling-size-m town and add it to --large-json")
+    large.add_argument("--scaling-size-m", type=float, default=1000.0)
+    large.add_argument("--large-json", type=Path, default=REPO / "bench" / "results" / "node_large_map.json")
     args = parser.parse_args(argv)
+    if args.large_map:
+        # Before Open3D / torch start their thread pools.
+        os.environ["OMP_NUM_THREADS"] = str(args.threads)
+        return large_map_main(args)
     if args.from_json:
         report = json.loads(args.from_json.read_text())
     else:
