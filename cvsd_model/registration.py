@@ -64,6 +64,10 @@ class RegistrationResult:
         }
 
 
+#: Fine-stage targets a Registrator keeps prepared (cvsd_model.fine.FineTarget, by target tensor).
+FINE_CACHE = 16
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -109,7 +113,9 @@ class Registrator:
         self.device = resolve_device(self.config.device)
         self.backend = make_backend(self.config.backend, self.config)
         self.diagnostics = backend_diagnostics(self.backend)
-        self._fine_target: tuple[torch.Tensor, FineTarget] | None = None  # last target, prepared
+        # Targets prepared for the fine stage, by tensor id (the tensor is held, so its id cannot be
+        # reused): a map described once, or its submaps, are prepared once each.
+        self._fine_targets: dict[int, tuple[torch.Tensor, FineTarget]] = {}
 
     def describe(self, points) -> Descriptors:
         """Superpoint descriptors of one cloud; compute a map's once and reuse them."""
@@ -221,12 +227,17 @@ class Registrator:
     def fine(self, src: Descriptors, tgt: Descriptors, transform: np.ndarray):
         """The fine stage (cvsd_model.fine.fine_align): ICP of the source's dense points (its
         superpoints without them) against the target's, from `transform`. The prepared target
-        is kept for the next call with the same target tensor (a map described once)."""
+        is kept for later calls with the same target tensor (a map or submap described once; the
+        FINE_CACHE most recent targets)."""
         source = src.extras.get("dense_points", src.points)
         target = tgt.extras.get("dense_points", tgt.points)
-        if self._fine_target is None or self._fine_target[0] is not target:
-            self._fine_target = (target, FineTarget(target.detach().cpu().double().numpy(), self.config.fine))
-        return fine_align(source.detach().cpu().double().numpy(), self._fine_target[1], transform, self.config.fine)
+        entry = self._fine_targets.pop(id(target), None)
+        if entry is None or entry[0] is not target:
+            entry = (target, FineTarget(target.detach().cpu().double().numpy(), self.config.fine))
+        self._fine_targets[id(target)] = entry  # most recent last
+        while len(self._fine_targets) > FINE_CACHE:
+            self._fine_targets.pop(next(iter(self._fine_targets)))
+        return fine_align(source.detach().cpu().double().numpy(), entry[1], transform, self.config.fine)
 
     def match(self, src: Descriptors, tgt: Descriptors) -> Correspondences:
         """The top-K superpoint correspondences by s = ReLU(C) * w that RANSAC receives."""
