@@ -682,6 +682,38 @@ def screening_scaling(args) -> dict:
             "index_seconds": index_seconds, "screen_seconds": times, "map_points": int(len(data["map_points"]))}
 
 
+def tile_probe(args) -> dict:
+    """Why registration fails on this map: each global query against one tile centred on its true
+    position (no search involved), for tile edges of 100 m (the node's submap_size) and 60 m (the
+    query's 30 m radius x 2), at the bench recipe and with 2048 superpoints."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from cvsd_model.registration import Registrator
+
+    data = large_map_data(args)
+    m = data["map_points"]
+    queries = _split(data["query_points"], data["query_sizes"])[: args.probe_queries]
+    out = {"queries": len(queries), "rows": []}
+    for label, over in (("bench recipe", {}), ("bench recipe, 2048 superpoints", {"matching.num_superpoints": 2048})):
+        reg = Registrator(**{**LARGE_RECIPE, **over})
+        for edge in (100.0, 60.0):
+            ok = 0
+            for k, points in enumerate(queries):
+                T = data["query_poses"][k]
+                x, y = T[0, 3], T[1, 3]
+                tile = m[(np.abs(m[:, 0] - x) < edge / 2) & (np.abs(m[:, 1] - y) < edge / 2)].copy()
+                tile[:, :2] -= np.array([x, y], dtype=np.float32)
+                T_local = T.copy()
+                T_local[:2, 3] -= (x, y)
+                result = reg.register(reg.describe(points), reg.describe(tile))
+                rte, rre = _errors(result.transform, T_local)
+                ok += int(rte <= 1.0 and rre <= 2.0)
+            out["rows"].append({"recipe": label, "tile_m": edge, "success": ok})
+            print(out["rows"][-1], flush=True)
+    return out
+
+
 def settings_voxel(points, settings):
     from cvsd_ros.relocalizer import voxel_downsample
 
@@ -784,10 +816,23 @@ def large_map_markdown(report: dict) -> str:
             f" {np.median(sc['screen_seconds']):.2f} s to score all {sc['submaps']} (stacking the index once per map:"
             f" {sc['index_seconds']:.1f} s). Registration work does not grow with the map: screen_keep submaps.",
         ]
+    probe = report.get("tile_probe")
+    if probe:
+        lines += ["", f"Why registration fails here (`--tile-probe`, code: {probe.get('code', '?')}): the first"
+                  f" {probe['queries']} global queries, each registered against ONE tile centred on its true position"
+                  " (no search):", "",
+                  "| recipe | tile edge | success |", "|---|---:|---:|"]
+        lines += [f"| {r['recipe']} | {r['tile_m']:g} m | {r['success']} / {probe['queries']} |" for r in probe["rows"]]
+        lines += ["", "A 30 m-radius query against a 100 m tile (the node's submap_size) mostly fails even at the right"
+                  " place, and more superpoints do not fix it; against a tile about the query's own size it mostly"
+                  " succeeds. With FPFH, submaps much larger than the query's footprint are the first limit on this"
+                  " map, before any screening."]
     lines += ["", f"Code: commit {report.get('commit', '?')} with this bench and cvsd_ros/map_search.py as committed"
               " after it.", "", "    " + report.get("command", ".venv/bin/python bench/node.py --large-map")]
     if sc:
         lines += ["    " + sc.get("command", "")]
+    if probe:
+        lines += ["    " + probe.get("command", "")]
     return "\n".join(lines)
 
 
@@ -842,6 +887,18 @@ def large_map_main(args) -> int:
         if not args.no_write:
             write_markdown_section(args.out, "large-maps", "Large maps", text)
             print(f"\nwrote the Large maps section of {args.out}")
+        return 0
+    if args.tile_probe:
+        probe = tile_probe(args)
+        probe["command"] = ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
+        probe["code"] = subprocess.run(["git", "-C", str(REPO), "describe", "--always", "--dirty"],
+                                       capture_output=True, text=True).stdout.strip()
+        if args.large_json.is_file() and not args.no_write:
+            report = json.loads(args.large_json.read_text())
+            report["tile_probe"] = probe
+            args.large_json.write_text(json.dumps(report, indent=1) + "\n")
+            write_markdown_section(args.out, "large-maps", "Large maps", large_map_markdown(report))
+            print(f"added to {args.large_json} and the Large maps section of {args.out}")
         return 0
     if args.screen_scaling:
         scaling = screening_scaling(args)
@@ -910,6 +967,9 @@ def main(argv: list[str] | None = None) -> int:
     large.add_argument("--screen-scaling", action="store_true",
                        help="time the screen at the submap count of a --scaling-size-m town and add it to --large-json")
     large.add_argument("--scaling-size-m", type=float, default=1000.0)
+    large.add_argument("--tile-probe", action="store_true",
+                       help="register queries against one tile centred on the truth (100 m vs 60 m); add to --large-json")
+    large.add_argument("--probe-queries", type=int, default=8)
     large.add_argument("--large-json", type=Path, default=REPO / "bench" / "results" / "node_large_map.json")
     args = parser.parse_args(argv)
     if args.large_map:
