@@ -8,7 +8,12 @@ of yaw and 10 m of horizontal translation applied to the source) in three varian
 * ``sparse``  every 4th beam kept on both clouds (beam ids recovered from the elevation angle,
               ``cvsd_model.data.augment.keep_every_nth_beam``; a 64-beam scan becomes 16-beam);
               skipped for the Livox MID-100 (non-repetitive pattern, no beams);
-* ``dropout`` 25 % of the points of each cloud dropped at random.
+* ``dropout`` 25 % of the points of each cloud dropped at random;
+* ``q_beam4`` / ``q_beam8`` / ``q_rand25`` / ``q_rand10`` (issue 13, cross-density): only the
+  query (source) is thinned, to 1 beam in 4 / 8 or a random 25 % / 10 % of its points; the
+  target keeps its full density. Precise and self groups only (trustworthy references);
+  ``q_beam8`` only where >= 8 beams remain. ``--self-pairs`` adds each scan of SELF_SCANS
+  against itself (exact reference: the offset).
 
 Methods, run one after another on the same clouds of each case (the order rotates per case, so
 that all see the same machine load):
@@ -22,7 +27,14 @@ that all see the same machine load):
               filter, edge-length 0.9 and distance checkers, RANSACConvergenceCriteria(100000,
               0.999)), timed end to end;
 * ``kiss``    the library's ``kiss-matcher`` method: KISS-Matcher (``kiss-matcher==1.0.2``)
-              with its default config at the same voxel.
+              with its default config at the same voxel;
+* ``kiss_fine`` the library's ``kiss-matcher-fine`` method: the same KISS-Matcher, then the fine
+              stage of ``config/relocalization.yaml`` (``--fine-config``), the fair peer of a
+              recipe with a fine stage.
+
+``--config FILE`` runs ``ours`` with a partial recipe (e.g. ``config/fpfh_recipe.yaml``), and
+``--alt-config`` a second one as ``ours_alt``; a run with cross-density variants also reports
+issue 13's families and targets.
 
 All methods are cvsd_model.eval.methods classes (the harness of ``cvsd-eval``); this bench
 only builds its cases (offsets, variants) and its report around them.
@@ -40,6 +52,7 @@ datasets) give the confidence AUROC failures to separate.
     .venv/bin/python bench/registration.py                      # full run, writes docs/benchmarks.md
     .venv/bin/python bench/registration.py --quick              # a small subset, writes bench/results/*_quick*
     .venv/bin/python bench/registration.py --from-csv bench/results/registration.csv   # re-report
+    .venv/bin/python bench/registration.py --profile --config config/fpfh_recipe.yaml --alt-config config/relocalization.yaml
 """
 from __future__ import annotations
 
@@ -861,8 +874,18 @@ def plot(rows, stats, conf, path: Path):
 def cases_text(cases: list[Case], args) -> str:
     n_pos = sum(1 for c in cases if c.group != "negative")
     n_neg = sum(1 for c in cases if c.group == "negative")
-    pairs = sorted({c.pair for c in cases if c.group != "negative"})
+    pairs = sorted({c.pair for c in cases if c.group not in ("negative", "self")})
+    n_self = len({c.pair for c in cases if c.group == "self"})
     n_offsets = 1 if args.quick else args.offsets_per_pair
+    cross = [v for v in args.variants if v in CROSS_VARIANTS]
+    cross_text = (f" Cross-density variants {', '.join(cross)} thin the query (source) only and keep the target "
+                  f"at full density: `q_beam4` / `q_beam8` keep 1 beam in 4 / 8 (`q_beam8` only where >= "
+                  f"{MIN_THINNED_BEAMS} beams remain: 64- and 128-beam sensors), `q_rand25` / `q_rand10` a seeded "
+                  f"random 25 % / 10 % of the points; they run on the precise and self groups only (trustworthy "
+                  f"references)." if cross else "")
+    self_text = (f" Plus {n_self} self pairs (group self: one scan of each spinning sensor, SELF_SCANS, against "
+                 f"itself under the same kind of offset, thinned by each cross-density variant; the reference is "
+                 f"the offset, exact)." if n_self else "")
     return (f"Cases: {len(pairs)} pairs of `reference_pairs.json` x {n_offsets} seeded random offsets "
             f"(indices {args.first_offset}-{args.first_offset + n_offsets - 1}, seed {args.seed}; "
             f"yaw uniform in +-180 deg, horizontal translation "
@@ -877,7 +900,7 @@ def cases_text(cases: list[Case], args) -> str:
             f"Not a held-out set: every run of this bench uses these scan pairs, including the "
             f"runs that chose `config/fpfh_recipe.yaml`"
             + (f"; offsets {args.first_offset}+ are fresh offsets of the same pairs." if
-               args.first_offset else "."))
+               args.first_offset else ".") + cross_text + self_text)
 
 
 def cpu_flags() -> list[str]:
@@ -916,6 +939,39 @@ def describe_run(args, command: str) -> dict:
         "negative_variants": args.negative_variants,
         "cpu_flags": cpu_flags(),
     }
+
+
+def profile_stages(data: Path, recipes: list[Path], repeats: int = 3) -> str:
+    """Stage timings (median of `repeats`) of Registrator.register for each recipe, with
+    KISS-Matcher timed in the same loop, on KITTI 00 000003 -> 000000: a 16-beam query (every
+    4th beam) and the full scan against the full target. The fine stage's prepared map is
+    dropped before every call (both clouds' work counted, as in the benchmark)."""
+    import statistics
+    from cvsd_model.config import load_config
+    from cvsd_model.eval.methods import make_method
+    from cvsd_model.registration import Registrator
+    velodyne = data / "kitti_odometry_00" / "velodyne"
+    target, query = read_points(velodyne / "000000.bin"), read_points(velodyne / "000003.bin")
+    kiss = make_method("kiss-matcher")
+    lines = ["| pair | recipe | stages [s] (median of %d) | total [s] | KISS-Matcher [s] |" % repeats,
+             "|---|---|---|---:|---:|"]
+    for label, source in (("16-beam 000003 vs 000000", keep_every_nth_beam(query, 4, 64)),
+                          ("64-beam 000003 vs 000000", query)):
+        for recipe in recipes:
+            reg = Registrator(load_config(recipe))
+            reg.register(source, target)  # warm-up
+            runs, kiss_times = [], []
+            for _ in range(repeats):
+                reg._fine_targets.clear()
+                t0 = time.perf_counter()
+                kiss.register(source, target)
+                kiss_times.append(time.perf_counter() - t0)
+                runs.append(reg.register(source, target).timings)
+            med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+            stages = ", ".join(f"{k} {v:.3f}" for k, v in med.items() if k != "total")
+            lines.append(f"| {label} | `{os.path.relpath(recipe.resolve(), REPO)}` | {stages} | "
+                         f"{med['total']:.3f} | {statistics.median(kiss_times):.3f} |")
+    return "\n".join(lines)
 
 
 def main(argv=None):
@@ -965,7 +1021,15 @@ def main(argv=None):
                         help="key of the section of --out that this run rewrites")
     parser.add_argument("--resume", action="store_true", help="reuse the rows already in --csv")
     parser.add_argument("--from-csv", type=Path, default=None, help="only re-report an existing CSV")
+    parser.add_argument("--profile", action="store_true",
+                        help="only print the stage timings of --config and --alt-config (default: the paper's "
+                             "recipe) with KISS-Matcher on a KITTI 00 pair, 16-beam and full query")
     args = parser.parse_args(argv)
+    if args.profile:
+        recipes = [p for p in (args.ours_config, args.alt_config) if p is not None] or [
+            REPO / "config" / "cvsd_reg.yaml"]
+        print(profile_stages(args.data, recipes))
+        return
     args.variants = [v for v in args.variants.split(",") if v]
     args.methods = [m for m in args.methods.split(",") if m]
     args.overrides = parse_overrides(args.set_items)
@@ -1063,7 +1127,9 @@ def main(argv=None):
     meta = {
         "command": command,
         "date": run_meta.get("date", datetime.date.today().isoformat()),
-        "machine": run_meta.get("machine", "?") + load,
+        "machine": run_meta.get("machine", "?") + load + (
+            f" CPU flags (avx512f / avx512_bf16 / amx_bf16 present): {', '.join(run_meta['cpu_flags']) or 'none'}."
+            if "cpu_flags" in run_meta else ""),
         "versions": run_meta.get("versions", "?") + (
             f" Ours: `config/cvsd_reg.yaml` defaults (backend {cfg.backend}, voxel {cfg.fpfh.voxel_size} m, "
             f"FPFH radii {cfg.fpfh.normal_radius}/{cfg.fpfh.feature_radius} m, M_inf "
