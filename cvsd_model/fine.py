@@ -31,6 +31,9 @@ class FineResult:
     start_fitness: float     # the same fraction under the start pose
     accepted: bool           # whether the ICP pose replaced the start
     iterations: int          # ICP iterations run
+    #: (6, 6) Hessian of the ICP cost at `transform` (small_gicp's H, rotation then translation,
+    #: in small_gicp's convention), for a pose covariance; None when the start was kept.
+    hessian: np.ndarray | None = None
 
 
 class FineTarget:
@@ -85,7 +88,8 @@ def fine_align(source_points: np.ndarray, target: FineTarget, T0: np.ndarray, cf
     T = np.asarray(result.T_target_source, dtype=np.float64)
     fit, rmse = fitness(src, target, T, cfg.inlier_distance, cfg.num_threads)
     if np.isfinite(T).all() and fit >= start_fit:
-        return FineResult(T, fit, rmse, start_fit, True, int(result.iterations))
+        return FineResult(T, fit, rmse, start_fit, True, int(result.iterations),
+                          np.asarray(result.H, dtype=np.float64).copy())
     return FineResult(T0, start_fit, start_rmse, start_fit, False, int(result.iterations))
 
 

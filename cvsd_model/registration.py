@@ -51,6 +51,9 @@ class RegistrationResult:
     fine: dict[str, float] = field(default_factory=dict)
     #: The pose before the fine stage (LGR's), (4, 4) T_target_source; None without a fine stage.
     coarse_transform: np.ndarray | None = None
+    #: (6, 6) Hessian of the fine stage's ICP cost at `transform` (cvsd_model.fine.FineResult);
+    #: None without a fine stage or when it kept LGR's pose. The inlier_* points above are LGR's.
+    fine_hessian: np.ndarray | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -178,12 +181,12 @@ class Registrator:
         transform = T.cpu().numpy().astype(np.float64)
         confidence = confidence_from_inliers(num_inliers, cfg.confidence.inlier_midpoint, cfg.confidence.inlier_scale)
         fine: dict[str, float] = {}
-        coarse_transform = None
+        coarse_transform = fine_hessian = None
         if cfg.fine.enabled:
             coarse_transform = transform
             t0 = time.perf_counter()
             outcome = self.fine(src, tgt, transform)
-            transform = outcome.transform
+            transform, fine_hessian = outcome.transform, outcome.hessian
             confidence *= fitness_confidence(outcome.fitness, cfg.fine.fitness_midpoint, cfg.fine.fitness_scale)
             fine = {"fitness": outcome.fitness, "rmse": outcome.rmse, "start_fitness": outcome.start_fitness,
                     "accepted": float(outcome.accepted), "iterations": float(outcome.iterations)}
@@ -200,6 +203,7 @@ class Registrator:
             inlier_target_points=tgt_xyz[mask].cpu().numpy(),
             fine=fine,
             coarse_transform=coarse_transform,
+            fine_hessian=fine_hessian,
         )
 
     def matching_target(self, tgt: Descriptors) -> Descriptors:

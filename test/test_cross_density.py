@@ -121,6 +121,7 @@ def test_fine_stage_refines_a_perturbed_pose_and_keeps_a_correct_one(shared_data
         rte, rre = relative_errors(out.transform, T_ref)
         assert out.accepted and rte < tol_m and rre < tol_deg, f"{name}: RTE {rte:.3f} m, RRE {rre:.3f} deg"
         assert out.fitness > out.start_fitness
+        assert out.hessian.shape == (6, 6) and np.linalg.eigvalsh(out.hessian).min() > 0  # for a covariance
         kept = fine_align(source, target, T_ref, cfg.fine)
         moved_m, moved_deg = relative_errors(kept.transform, T_ref)
         assert moved_m < keep_m and moved_deg < keep_deg, f"{name}: moved {moved_m:.3f} m, {moved_deg:.3f} deg"
