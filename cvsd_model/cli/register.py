@@ -54,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     for row in result.transform:
         print("  " + " ".join(f"{v: .6f}" for v in row))
     print(f"confidence = {result.confidence:.3f}  (inliers {result.num_inliers}, correspondences {result.num_correspondences})")
+    if result.fine:  # a recipe with the fine stage (e.g. config/relocalization.yaml)
+        print(f"fine stage: fitness {result.fine['fitness']:.3f} (LGR pose {result.fine['start_fitness']:.3f}), "
+              f"rmse {result.fine['rmse']:.3f} m, {'ICP pose kept' if result.fine['accepted'] else 'LGR pose kept'}")
     print("timings [s]: " + ", ".join(f"{k} {v:.3f}" for k, v in result.timings.items()))
     return 0
 
