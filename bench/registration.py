@@ -839,19 +839,21 @@ def plot(rows, stats, conf, path: Path):
         xs = np.arange(len(keys)) + (k - (len(present) - 1) / 2) * width
         bars = ax.bar(xs, values, width, label=METHOD_LABELS[method], color=colors[method])
         ax.bar_label(bars, fmt="%.0f", fontsize=5, padding=1)
-    ax.set_xticks(np.arange(len(keys)), labels, fontsize=8)
+    ax.set_xticks(np.arange(len(keys)), labels, fontsize=7, rotation=90 if len(keys) > 6 else 0)
     ax.set_ylabel("SR@1m/2deg [%]")
     ax.set_ylim(0, 110)
     ax.set_title("Success rate per group / variant")
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
-    if "ours" in conf:
-        c = conf["ours"]
+    # The confidence panels show the product recipe in an issue-13 run (cross-density variants)
+    me = "ours_alt" if "ours_alt" in conf and any(r["variant"] in CROSS_VARIANTS for r in rows) else "ours"
+    if me in conf:
+        c = conf[me]
         ax = axes[1]
         bins = np.linspace(0, 1, 21)
         ax.hist(c["scores"][c["labels"]], bins=bins, alpha=0.7, label=f"success ({c['n_success']})", color="tab:green")
         ax.hist(c["scores"][~c["labels"]], bins=bins, alpha=0.7, label=f"failure ({c['n_failure']})", color="tab:red")
         ax.set_yscale("log")
-        ax.set_xlabel("confidence (ours)")
+        ax.set_xlabel(f"confidence ({'product recipe' if me == 'ours_alt' else 'ours'})")
         ax.set_ylabel("cases")
         ax.set_title(f"Confidence, label success@1m/2deg, AUROC {_fmt(c['auroc'])}")
         ax.legend(fontsize=8)
@@ -862,7 +864,7 @@ def plot(rows, stats, conf, path: Path):
         ax.hist(np.clip(succ, 1, None) if succ.size else [], bins=bins, alpha=0.7, label="success", color="tab:green")
         ax.hist(np.clip(fail, 1, None) if fail.size else [], bins=bins, alpha=0.7, label="failure", color="tab:red")
         ax.set_xscale("log")
-        ax.set_xlabel("LGR inliers (ours)")
+        ax.set_xlabel(f"LGR inliers ({'product recipe' if me == 'ours_alt' else 'ours'})")
         ax.set_title("Inlier counts behind the confidence")
         ax.legend(fontsize=8)
     fig.tight_layout()
