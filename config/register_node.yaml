@@ -15,9 +15,10 @@
 #     recipe:
 #       ransac:
 #         num_hypotheses: 5000
-# or name a partial recipe file whose keys become the recipe.* defaults, e.g. the FPFH
-# backend's own (8 RANSAC hypotheses refined, the best-overlapping kept; see config/fpfh_recipe.yaml):
-#     recipe_file: fpfh_recipe.yaml
+# The partial recipe file named by recipe_file supplies the recipe.* defaults: by default the
+# product recipe config/relocalization.yaml (consistency-graph coarse stage, dense-target
+# matching, small_gicp fine stage; docs/benchmarks.md, registration-cross); "" gives the paper's
+# recipe unchanged, fpfh_recipe.yaml the FPFH backend's earlier one.
 register_node:
   ros__parameters:
     autostart: true           # configure + activate at start-up; false: wait for a lifecycle manager (nav2)
@@ -37,8 +38,8 @@ register_node:
     query_qos: auto           # auto (match the publishers: reliable unless one is best effort) | sensor_data | reliable
     max_scan_age: 2.0         # [s] drop queries older than this (node clock - stamp; 0 never drops); use_sim_time with bags
     # --- registration ---
-    recipe_file: ""           # partial recipe YAML over config/cvsd_reg.yaml ("" = the paper's recipe)
-    min_confidence: 0.9       # below this no pose is published (0.9 = 41 LGR inliers with the default confidence)
+    recipe_file: relocalization.yaml   # product recipe (sparse query vs dense map, fine stage); "" = the paper's recipe
+    min_confidence: 0.9       # below this no pose is published (relocalization.yaml: fine-stage fitness >= 0.69 and >= 3 LGR inliers)
     mode: continuous          # continuous: register every query (newest wins) | on_demand: only after ~/relocalize
     relocalize_timeout: 30.0  # [s] ~/relocalize waits this long for the outcome of the next registration
     # --- map ---
@@ -59,6 +60,6 @@ register_node:
     global_check_every: 10    # every 10 fixes of a track one query searches the whole map (breaks a wrong track)
     # --- outputs ---
     publish_initialpose: false   # also publish accepted fixes on initialpose_out (remap to /initialpose for AMCL)
-    covariance_floor_position: 0.05     # [m] std added to x, y, z of every covariance
-    covariance_floor_rotation_deg: 0.5  # [deg] std added to roll, pitch, yaw
+    covariance_floor_position: 0.28     # [m] std added to x, y, z of every covariance (bench/covariance.py:
+    covariance_floor_rotation_deg: 0.28 # [deg] ... 94-100 % of real errors inside the 95 % ellipsoid, 17-20 % without)
     diagnostics_period: 1.0   # [s] period of /diagnostics (also sent after every result)

@@ -209,8 +209,11 @@ class Registrator:
     def matching_target(self, tgt: Descriptors) -> Descriptors:
         """The target rows the source superpoints are matched against: its superpoints, or with
         matching.target_points: dense (and a backend that keeps dense points) every dense point.
-        Correspondence target indices (Registrator.match) index this Descriptors' points."""
-        if self.config.matching.target_points != "dense" or "dense_features" not in tgt.extras:
+        Correspondence target indices (Registrator.match) index this Descriptors' points.
+        A backend whose correspondence weights read per-superpoint extras (the cvsd confidence
+        head reads `projected`) keeps its superpoints: those extras have no dense rows."""
+        if self.config.matching.target_points != "dense" or "dense_features" not in tgt.extras \
+                or "projected" in tgt.extras:
             return tgt
         return Descriptors(tgt.extras["dense_points"], tgt.extras["dense_features"], tgt.num_input_points,
                            dict(tgt.extras))

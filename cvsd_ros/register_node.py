@@ -232,6 +232,28 @@ RECIPE_PARAMETERS: dict[str, ParamSpec] = {
                                                            "distinct_translation count as one.", (0.0, 180.0)),
     "verification.overlap_cell": ParamSpec(float, "Cell edge [m] of the source-in-target overlap score.",
                                            (1e-3, 100.0)),
+    "matching.target_points": ParamSpec(str, "Match source superpoints against target superpoints (the paper) or "
+                                              "every dense target point (a sparse query in a dense map).",
+                                        choices=("superpoints", "dense")),
+    "coarse.estimator": ParamSpec(str, "Coarse pose: ransac (the paper's 3-point RANSAC) or consistency (pairwise "
+                                       "consistency graph, cvsd_model/coarse.py).", choices=("ransac", "consistency")),
+    "coarse.compatibility_threshold": ParamSpec(float, "[m] two correspondences are compatible when their lengths "
+                                                       "differ by less than this.", (1e-3, 100.0)),
+    "coarse.num_seeds": ParamSpec(int, "Consistency graph: consensus sets fitted.", (1, 10**6)),
+    "coarse.neighbours": ParamSpec(int, "Consistency graph: partners per seed.", (2, 10**6)),
+    "fine.enabled": ParamSpec(bool, "ICP of the query against the dense target after LGR (small_gicp); its "
+                                    "fitness multiplies the confidence."),
+    "fine.method": ParamSpec(str, "Fine stage ICP variant.", choices=("PLANE_ICP", "GICP", "ICP")),
+    "fine.max_correspondence_distance": ParamSpec(float, "[m] fine stage correspondence distance.", (1e-3, 100.0)),
+    "fine.max_iterations": ParamSpec(int, "Fine stage ICP iterations.", (1, 10**5)),
+    "fine.num_neighbors": ParamSpec(int, "Neighbours for the target's normals / covariances.", (3, 10**4)),
+    "fine.inlier_distance": ParamSpec(float, "[m] fitness radius: share of query points this close to the map.",
+                                      (1e-3, 100.0)),
+    "fine.num_threads": ParamSpec(int, "Threads of the fine stage.", (1, 1024)),
+    "fine.fitness_midpoint": ParamSpec(float, "Fitness at which the confidence factor is 0.5.", (0.0, 1.0)),
+    "fine.fitness_scale": ParamSpec(float, "Fitness scale of the confidence factor's sigmoid.", (1e-4, 10.0)),
+    "fpfh.implementation": ParamSpec(str, "FPFH backend sampling: torch (the paper runs) or open3d (the same rule "
+                                          "in C++).", choices=("torch", "open3d")),
     "confidence.inlier_midpoint": ParamSpec(float, "Inlier count at which confidence is 0.5.", (0.0, 1e6)),
     "confidence.inlier_scale": ParamSpec(float, "Inlier count scale of the confidence sigmoid.", (1e-3, 1e6)),
     "fpfh.voxel_size": ParamSpec(float, "FPFH backend: voxel edge [m] before normals and features.", (1e-3, 100.0)),

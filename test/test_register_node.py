@@ -132,7 +132,11 @@ def test_parameters_have_descriptors_and_documented_defaults(context):
     try:
         node_yaml = yaml.safe_load((REPO / "config" / "register_node.yaml").read_text())
         yaml_params = node_yaml["register_node"]["ros__parameters"]
-        recipe_yaml = flatten(load_config())
+        # The node's recipe defaults: config/cvsd_reg.yaml under the recipe_file its YAML names
+        # (the product recipe, config/relocalization.yaml).
+        assert yaml_params["recipe_file"] == "relocalization.yaml"
+        recipe_yaml = flatten(load_config(REPO / "config" / yaml_params["recipe_file"]))
+        assert recipe_yaml["fine.enabled"] and recipe_yaml["coarse.estimator"] == "consistency"
         for name, spec in NODE_PARAMETERS.items():
             descriptor = node.describe_parameter(name)
             assert descriptor.description, name
@@ -145,7 +149,7 @@ def test_parameters_have_descriptors_and_documented_defaults(context):
                 assert expected == "~/.cache/cvsd_ros/maps" and node.get_parameter(name).value == ""
                 continue
             assert node.get_parameter(name).value == expected, name
-        # Every recipe key is a read-only recipe.* parameter defaulting to config/cvsd_reg.yaml.
+        # Every recipe key is a read-only recipe.* parameter defaulting to that recipe.
         for key, value in recipe_yaml.items():
             if key in ("backend", "cvsd.checkpoint"):
                 assert f"recipe.{key}" not in node._parameters  # exposed as backend / checkpoint
