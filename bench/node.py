@@ -935,6 +935,129 @@ def large_map_main(args) -> int:
     return 0
 
 
+def place_search_run(args) -> dict:
+    """The relocalizer as the node runs it by default: the product recipe
+    (config/relocalization.yaml), BEV place search + fine stage starts, screen_keep; on the same
+    town and queries as --large-map. Global queries with no prior, then tracks with odometry; the
+    first --exhaustive queries are also registered against every submap (screen_keep 0, no
+    place search) for the success rate to compare with."""
+    import torch
+    from tqdm import tqdm
+
+    torch.set_num_threads(args.threads)
+    from cvsd_model.config import load_config
+    from cvsd_model.registration import Registrator
+    from cvsd_ros.bev_search import BevSettings
+    from cvsd_ros.map_cache import MapCache
+    from cvsd_ros.relocalizer import MapSettings, QueryJob, Relocalizer
+    from cvsd_ros.tracking import SearchSettings
+
+    data = large_map_data(args)
+    map_points = data["map_points"]
+    settings = MapSettings(**LARGE_MAP_SETTINGS)
+    recipe_file = REPO / "config" / "relocalization.yaml"
+    registrator = Registrator(load_config(recipe_file))
+    cache = MapCache(args.cache_dir / "maps", log=lambda m: print(m, flush=True))
+    reloc = Relocalizer(registrator, settings, min_confidence=args.min_confidence, screen_keep=args.keep,
+                        search=SearchSettings(), map_cache=cache, place_search=BevSettings())
+    report: dict = {"settings": LARGE_MAP_SETTINGS, "recipe_file": "config/relocalization.yaml", "keep": args.keep,
+                    "min_confidence": args.min_confidence, "query_kind": args.query_kind, "threads": args.threads,
+                    "size_m": args.size_m, "town_seed": args.town_seed, "map_points": int(len(map_points)),
+                    "place_search": "bev " + repr(BevSettings())}
+    print(f"map: {len(map_points)} points; preparing (cache {args.cache_dir / 'maps'}) ...", flush=True)
+    t0 = time.perf_counter()
+    prepared = reloc.load_map(map_points, "large-map")
+    report["prepare_seconds"] = time.perf_counter() - t0
+    report["cache_hit"] = bool(reloc.stats().map_cache_hits)
+    report["describe_seconds"] = prepared.describe_seconds
+    report["submaps"] = len(prepared.submaps)
+    queries = _split(data["query_points"], data["query_sizes"])
+    rows = []
+    for k, (points, T_true) in enumerate(tqdm(list(zip(queries, data["query_poses"])), desc="global", unit="query")):
+        reloc.set_hint(None)
+        loc = reloc.localize(QueryJob(points=points))
+        rte, rre = _errors(loc.T_map_base, T_true)
+        row = {"query": k, "seconds": loc.registration_seconds, "rte_m": rte, "rre_deg": rre,
+               "success": bool(rte <= 1.0 and rre <= 2.0), "accepted": loc.accepted, "confidence": loc.confidence,
+               "searched": loc.submaps_searched, "search": loc.search.reason}
+        if k < args.exhaustive:
+            place, keep = reloc._bev, reloc.screen_keep
+            reloc._bev, reloc.screen_keep = None, 0
+            reloc.set_hint(None)
+            full = reloc.localize(QueryJob(points=points))
+            reloc._bev, reloc.screen_keep = place, keep
+            erte, erre = _errors(full.T_map_base, T_true)
+            row.update({"exhaustive_seconds": full.registration_seconds,
+                        "exhaustive_success": bool(erte <= 1.0 and erre <= 2.0 and full.accepted),
+                        "exhaustive_any_success": bool(erte <= 1.0 and erre <= 2.0)})
+        rows.append(row)
+    report["global"] = rows
+    track_points = _split(data["track_points"], data["track_sizes"])
+    tracks = []
+    for j in tqdm(range(args.tracks), desc="tracks", unit="track"):
+        reloc.set_hint(None)
+        for k in range(args.track_steps):
+            i = j * args.track_steps + k
+            loc = reloc.localize(QueryJob(points=track_points[i], T_odom_base=data["track_odom"][i]))
+            rte, rre = _errors(loc.T_map_base, data["track_true"][i])
+            tracks.append({"track": j, "step": k, "search": loc.search.reason, "seconds": loc.registration_seconds,
+                           "searched": loc.submaps_searched, "success": bool(rte <= 1.0 and rre <= 2.0),
+                           "accepted": loc.accepted, "verdict": loc.verdict})
+    report["tracking"] = tracks
+    return report
+
+
+def place_search_markdown(r: dict) -> str:
+    g, t = r["global"], [x for x in r["tracking"] if x["search"] == "tracking"]
+    ex = [x for x in g if "exhaustive_success" in x]
+    wrong = sum(1 for x in g + r["tracking"] if x["accepted"] and not x["success"])
+    med = lambda xs: float(np.median(xs)) if xs else float("nan")  # noqa: E731
+    lines = [
+        f"`{r['command']}` ({r['date']}, {r['machine']}; CPU flags: {r['cpu_flags']}; load average "
+        f"{r['load_average'][0]:.1f} -> {r['load_average'][1]:.1f}, so times are upper bounds of an idle machine). "
+        "The relocalizer as register_node runs it by default: FPFH descriptors through this project's pipeline "
+        "with the product recipe `config/relocalization.yaml` (not CVSD-Reg), BEV place search "
+        "(cvsd_ros/bev_search.py) and fine-stage starts, screen_keep "
+        f"{r['keep']}, min_confidence {r['min_confidence']}. Map: the --large-map town ({r['size_m']:g} m, "
+        f"{r['map_points']:,} points), **{r['submaps']} submaps** of the node's layout; prepared in "
+        f"{r['prepare_seconds']:.0f} s ({'from the map cache' if r['cache_hit'] else 'described now'}; "
+        f"describing took {r['describe_seconds']:.0f} s). Queries: the same {len(g)} crops; success = 1 m / 2 deg "
+        "and accepted.",
+        "",
+        "| | value |", "|---|---:|",
+        f"| global, no prior: success (accepted and within 1 m / 2 deg) | {sum(x['success'] and x['accepted'] for x in g)} / {len(g)} |",
+        f"| global: time per query, median / max | {med([x['seconds'] for x in g]):.2f} / {max(x['seconds'] for x in g):.2f} s |",
+        f"| the same first {len(ex)} queries: place search / every submap registered | "
+        f"{sum(x['success'] and x['accepted'] for x in ex)} / {sum(x['exhaustive_success'] for x in ex)} of {len(ex)} |",
+        f"| every submap registered: time per query, median | {med([x['exhaustive_seconds'] for x in ex]):.1f} s |",
+        f"| tracking with odometry: success | {sum(x['success'] and x['accepted'] for x in t)} / {len(t)} |",
+        f"| tracking: time per query, median / max | {med([x['seconds'] for x in t]):.2f} / "
+        f"{max([x['seconds'] for x in t] or [float('nan')]):.2f} s |",
+        f"| accepted poses outside 1 m / 2 deg (all queries) | {wrong} |",
+    ]
+    return "\n".join(lines)
+
+
+def place_search_main(args) -> int:
+    load_before = os.getloadavg()[0]
+    report = place_search_run(args)
+    report["load_average"] = [load_before, os.getloadavg()[0]]
+    report["date"] = datetime.date.today().isoformat()
+    report["machine"] = f"{platform.machine()}, {os.cpu_count()} CPU threads, no GPU used"
+    report["cpu_flags"] = cpu_flags()
+    report["command"] = ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
+    report["commit"] = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                      text=True).stdout.strip()
+    text = place_search_markdown(report)
+    print(text)
+    if not args.no_write:
+        path = REPO / "bench" / "results" / "node_place_search.json"
+        path.write_text(json.dumps(report, indent=1) + "\n")
+        write_markdown_section(args.out, "place-search", "Large maps: place search (the node's default)", text)
+        print(f"\nwrote the place-search section of {args.out} and {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -949,6 +1072,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--from-json", type=Path, help="re-render the Node section from a saved report")
     large = parser.add_argument_group("large map (--large-map: the relocalizer on a simulated 1 km town)")
     large.add_argument("--large-map", action="store_true", help="run the large-map bench instead of the node phases")
+    large.add_argument("--place-search", action="store_true",
+                       help="the large-map town through the node's default: product recipe + BEV place search")
     large.add_argument("--size-m", type=float, default=500.0)
     large.add_argument("--town-seed", type=int, default=7)
     large.add_argument("--queries", type=int, default=12, help="global queries (default 12)")
@@ -972,6 +1097,8 @@ def main(argv: list[str] | None = None) -> int:
     large.add_argument("--probe-queries", type=int, default=8)
     large.add_argument("--large-json", type=Path, default=REPO / "bench" / "results" / "node_large_map.json")
     args = parser.parse_args(argv)
+    if args.place_search:
+        return place_search_main(args)
     if args.large_map:
         # Before Open3D / torch start their thread pools.
         os.environ["OMP_NUM_THREADS"] = str(args.threads)

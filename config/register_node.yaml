@@ -49,6 +49,7 @@ register_node:
     submap_overlap: 60.0      # [m] overlap of neighbouring submaps: about the diameter a scan covers
     min_submap_points: 500    # submaps with fewer points (after downsampling) are not searched
     map_cache_dir: "~/.cache/cvsd_ros/maps"   # described maps are kept here (map + recipe + checkpoint key); "" = off
+    place_search: bev         # global search: places whose vertical structure fits the scan (BEV), fine stage there | none
     screen_keep: 3            # more submaps than this in the search region: screen all, register the best 3 (0 = all)
     # --- search between fixes (rule: cvsd_ros/tracking.py) ---
     prior_radius: 30.0        # [m] smallest search radius around an initialpose hint (3 sigma of its covariance if larger)

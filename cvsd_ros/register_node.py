@@ -86,6 +86,7 @@ from std_srvs.srv import Trigger
 from cvsd_model.config import INTENSITY_RULE_CHOICES, PRECISION_CHOICES, ConfigError, flatten, load_config
 from cvsd_model.io import CloudReadError, read_points
 from cvsd_model.registration import Registrator
+from cvsd_ros.bev_search import BevSettings
 from cvsd_ros.pointcloud2 import PointCloud2Error, cloud_to_array
 from cvsd_ros.relocalizer import (MODES, CovarianceFloor, FrameError, Localization, MapSettings, QueryJob, Relocalizer,
                                   SubmapMap)
@@ -98,6 +99,7 @@ RECIPE_PREFIX = "recipe."
 QUERY_QOS_CHOICES = ("auto", "sensor_data", "reliable")
 EXTRINSIC_SOURCES = ("auto", "tf", "static")
 ODOMETRY_SOURCES = ("auto", "topic", "tf", "none")
+PLACE_SEARCH_CHOICES = ("bev", "none")
 # Recipe keys exposed under their own (shorter, conventional) node parameter names.
 RECIPE_ALIASES = {"backend": "backend", "checkpoint": "cvsd.checkpoint"}
 
@@ -186,6 +188,9 @@ NODE_PARAMETERS: dict[str, ParamSpec] = {
                                          "wrong track (0: never).", (0, 10**6)),
     "screen_keep": ParamSpec(int, "With more submaps in the search region than this, all are screened by descriptor "
                                   "agreement and only this many registered (0: register every one).", (0, 10**6)),
+    "place_search": ParamSpec(str, "Global search: bev (find the places whose vertical structure fits the scan's, "
+                                   "cvsd_ros/bev_search.py, and start the fine stage there) or none (descriptor "
+                                   "screening only).", choices=PLACE_SEARCH_CHOICES),
     "map_cache_dir": ParamSpec(str, "Directory of the on-disk map descriptor cache (keyed by map, recipe and "
                                     "checkpoint); empty: no cache."),
     "map_voxel_size": ParamSpec(float, "Voxel edge [m] for downsampling the map before splitting; 0 keeps all points.",
@@ -538,6 +543,7 @@ class RegisterNode(LifecycleNode):
         _check_choice("query_qos", self._value("query_qos"), QUERY_QOS_CHOICES)
         _check_choice("extrinsic_source", self._value("extrinsic_source"), EXTRINSIC_SOURCES)
         _check_choice("odometry_source", self._value("odometry_source"), ODOMETRY_SOURCES)
+        _check_choice("place_search", self._value("place_search"), PLACE_SEARCH_CHOICES)
         self.T_base_sensor_static = matrix_from_xyzrpy(self._value("base_to_sensor"))
         for name in ("map_frame", "odom_frame", "base_frame"):
             if not self._value(name) or self._value(name).startswith("/"):
@@ -613,7 +619,8 @@ class RegisterNode(LifecycleNode):
             search=self.search_settings, covariance_floor=self.covariance_floor,
             screen_keep=self._value("screen_keep"), max_scan_age=self._value("max_scan_age"),
             now_ns=lambda: self.get_clock().now().nanoseconds, resolve_frames=self._resolve_frames,
-            map_cache=map_cache, on_localization=self._publish_localization, on_map=self._on_map_ready,
+            map_cache=map_cache, place_search=BevSettings() if self._value("place_search") == "bev" else None,
+            on_localization=self._publish_localization, on_map=self._on_map_ready,
             on_error=self._on_worker_error,
         )
 

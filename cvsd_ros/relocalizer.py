@@ -437,7 +437,7 @@ class Localization:
     num_correspondences: int
     covariance: np.ndarray       # (6, 6) of T_map_base, see pose_covariance and covariance_at_base
     submap_index: int
-    submaps_searched: int        # registered with RANSAC + LGR
+    submaps_searched: int        # aligned against: registered (RANSAC + LGR) or fine stage from a start
     submaps_screened: int        # considered (screened when more than screen_keep)
     search: SearchRegion
     candidates: list[Candidate]  # every registered submap's result, best first
@@ -530,6 +530,7 @@ class Relocalizer:
         now_ns: Callable[[], int] | None = None,
         resolve_frames: Callable[[QueryJob], QueryJob] | None = None,
         map_cache: Any = None,
+        place_search: Any = None,
         on_localization: Callable[[Localization], None] | None = None,
         on_map: Callable[[SubmapMap], None] | None = None,
         on_error: Callable[[str, str, Any], None] | None = None,
@@ -551,6 +552,8 @@ class Relocalizer:
         self.now_ns = now_ns or time.time_ns
         self.resolve_frames = resolve_frames or (lambda job: job)
         self.map_cache = map_cache
+        self.place_search = place_search      # cvsd_ros.bev_search.BevSettings, or None
+        self._bev: Any = None
         self.on_localization = on_localization or (lambda loc: None)
         self.on_map = on_map or (lambda m: None)
         self.on_error = on_error or (lambda stage, message, job: None)
@@ -668,10 +671,16 @@ class Relocalizer:
                 self._stats.last_error = f"map{(' ' + source) if source else ''}: {exc}"
                 self._stats.state = self._stats.state if self._map is not None else "waiting_for_map"
             raise
+        bev = None
+        if self.place_search is not None:
+            from cvsd_ros.bev_search import BevIndex
+
+            bev = BevIndex(points[np.isfinite(points[:, :3]).all(axis=1)], self.place_search)
         lo = np.min([s.bounds[:2] for s in prepared.submaps], axis=0)
         hi = np.max([s.bounds[2:] for s in prepared.submaps], axis=0)
         with self._lock:
             self._map = prepared
+            self._bev = bev
             self.last_map_from_cache = cached
             # Anchors belong to the old map; a new map is searched from scratch.
             self.policy.clear()
@@ -687,8 +696,14 @@ class Relocalizer:
         return prepared
 
     def _search_submaps(self, current: SubmapMap, region: SearchRegion, query) -> tuple[list[Submap], int]:
-        """The submaps to register: those in the region, screened down to screen_keep."""
+        """The submaps to register: those in the region; with a prediction (tracking) the one
+        whose centre is nearest to it; else screened down to screen_keep by descriptor agreement."""
         in_region = current.select(region)
+        if region.reason == "tracking" and not region.is_global and self.screen_keep:
+            x, y = region.centre_xy
+            # A tile whose centre is nearest the prediction holds the scan's footprint (the overlap
+            # is about a scan's diameter); registering more tiles only costs time.
+            return sorted(in_region, key=lambda s: math.hypot(s.origin[0] - x, s.origin[1] - y))[:1], len(in_region)
         if self.screen_keep and len(in_region) > self.screen_keep:
             from cvsd_ros.map_search import ScreeningIndex, rank_submaps
 
@@ -699,6 +714,68 @@ class Relocalizer:
             ranked = rank_submaps(query, in_region, keep=self.screen_keep, index=self._screen_index[1])
             return [submap for submap, _ in ranked], len(in_region)
         return in_region, len(in_region)
+
+    def _start_poses(self, current: SubmapMap, region: SearchRegion, job: QueryJob,
+                     bev) -> list[tuple[Submap, np.ndarray, str]]:
+        """Poses to start the fine stage from, with the submap to align against: the prediction
+        (tracking), else the places the BEV search finds (cvsd_ros.bev_search) in the region."""
+        if not self.registrator.config.fine.enabled:
+            return []  # the confidence of a fine-stage start is its fitness: only with a recipe that has one
+        if region.reason == "tracking" and region.predicted is not None and not region.is_global:
+            if not math.isfinite(region.gate_translation):
+                return []  # without odometry the last fix is no start: the robot has moved since
+            T_map_sensor = region.predicted @ job.T_base_sensor
+            x, y = T_map_sensor[0, 3], T_map_sensor[1, 3]
+            submap = min(current.submaps, key=lambda s: math.hypot(s.origin[0] - x, s.origin[1] - y))
+            return [(submap, T_map_sensor, "prediction")]
+        if bev is None:
+            return []
+        starts = []
+        for place in bev.locate(job.points):
+            if not region.is_global and math.hypot(place.x - region.centre_xy[0],
+                                                    place.y - region.centre_xy[1]) > region.radius:
+                continue
+            submap = min(current.submaps, key=lambda s: math.hypot(s.origin[0] - place.x, s.origin[1] - place.y))
+            local = submap.points
+            near = np.hypot(local[:, 0] + submap.origin[0] - place.x, local[:, 1] + submap.origin[1] - place.y) < 20.0
+            query_near = np.hypot(job.points[:, 0], job.points[:, 1]) < 20.0
+            # Height: the ground under the place in the map, less the ground under the sensor in
+            # the query (a LiDAR's own height is unknown here).
+            z = (np.percentile(local[near, 2], 5) + submap.origin[2] if near.any() else 0.0) - \
+                (np.percentile(job.points[query_near, 2], 5) if query_near.any() else 0.0)
+            T = np.eye(4)
+            T[:2, :2] = [[math.cos(place.yaw), -math.sin(place.yaw)], [math.sin(place.yaw), math.cos(place.yaw)]]
+            T[:3, 3] = [place.x, place.y, z]
+            starts.append((submap, T, "place"))
+        return starts
+
+    def _fine_candidate(self, query, submap: Submap, T_map_sensor0: np.ndarray, T_sensor_base: np.ndarray,
+                        region: SearchRegion):
+        """The recipe's fine stage from a start pose: (Candidate, result-like, submap, T_map_sensor)."""
+        from cvsd_model.fine import fitness_confidence
+
+        T0 = T_map_sensor0.copy()
+        T0[:3, 3] -= submap.origin
+        fine = self.registrator.fine(query, submap.descriptors, T0)
+        cfg = self.registrator.config.fine
+        confidence = fitness_confidence(fine.fitness, cfg.fitness_midpoint, cfg.fitness_scale)
+        src = query.extras.get("dense_points", query.points).detach().cpu().double().numpy()
+        tgt = submap.descriptors.extras.get("dense_points", submap.descriptors.points).detach().cpu().double().numpy()
+        moved = src @ fine.transform[:3, :3].T + fine.transform[:3, 3]
+        from scipy.spatial import cKDTree
+
+        distance, index = cKDTree(tgt).query(moved, distance_upper_bound=cfg.inlier_distance)
+        inlier = np.isfinite(distance)
+        result = RegistrationResult(
+            transform=fine.transform, confidence=confidence, num_correspondences=int(src.shape[0]),
+            num_inliers=int(inlier.sum()), inlier_source_points=src[inlier], inlier_target_points=tgt[index[inlier]],
+            fine={"fitness": fine.fitness, "rmse": fine.rmse, "start_fitness": fine.start_fitness,
+                  "accepted": float(fine.accepted)})
+        T_map_sensor = np.asarray(fine.transform, dtype=np.float64).copy()
+        T_map_sensor[:3, 3] += submap.origin
+        T_map_base = T_map_sensor @ T_sensor_base
+        candidate = Candidate(T_map_base, confidence, result.num_inliers, submap.index, region.agrees(T_map_base))
+        return candidate, result, submap, T_map_sensor
 
     def localize(self, job: QueryJob | np.ndarray) -> Localization:
         """Register one query against the current map (raises RuntimeError without a map,
@@ -718,12 +795,28 @@ class Relocalizer:
             raise
         region = self.policy.region(job.T_odom_base)
         start = time.perf_counter()
+        threshold = self._min_confidence
         try:
             query = self.registrator.describe(job.points)
-            submaps, screened = self._search_submaps(current, region, query)
             candidates: list[tuple[Candidate, RegistrationResult, Submap, np.ndarray]] = []
             failures = []
             T_sensor_base = se3_inverse(job.T_base_sensor)
+            # A start pose (odometry's prediction, or a place from the BEV search) and the fine
+            # stage answer most queries at a fraction of a registration's cost; the registration
+            # below runs when none of them is confident and agrees with the prediction.
+            bev = self._bev
+            for submap, T0, _ in self._start_poses(current, region, job, bev):
+                candidates.append(self._fine_candidate(query, submap, T0, T_sensor_base, region))
+            settled = any(c[0].confidence >= threshold and c[0].agrees for c in candidates)
+            submaps, screened = ([], len(current.select(region))) if settled else \
+                self._search_submaps(current, region, query)
+            if bev is not None and not settled and region.reason != "tracking":
+                # The BEV places' submaps, then the descriptor screen's, up to screen_keep.
+                keep = max(self.screen_keep, 1)
+                ordered: dict[int, Submap] = {}
+                for submap in [c[2] for c in candidates] + submaps:
+                    ordered.setdefault(submap.index, submap)
+                submaps = list(ordered.values())[:keep]
             for submap in submaps:
                 if self._closed:
                     raise Cancelled("registration abandoned")
@@ -754,7 +847,6 @@ class Relocalizer:
                 self._stats.state = "registration_failed"
             raise
         seconds = time.perf_counter() - start
-        threshold = self._min_confidence
         # Best first: a confident result that agrees with the prediction, then confidence, inliers.
         candidates.sort(key=lambda c: (c[0].confidence >= threshold and c[0].agrees, c[0].confidence,
                                        c[0].num_inliers), reverse=True)
@@ -767,11 +859,12 @@ class Relocalizer:
                                      floor=self.covariance_floor)
         covariance = covariance_at_base(covariance, T_map_sensor, best.T_map_base)
         T_map_odom = None if job.T_odom_base is None else best.T_map_base @ se3_inverse(job.T_odom_base)
+        aligned = len({c[2].index for c in candidates})
         localization = Localization(
             job=job, transform=T_map_sensor, T_map_base=best.T_map_base, T_map_odom=T_map_odom,
             confidence=best.confidence, accepted=accepted, verdict=verdict,
             num_inliers=best.num_inliers, num_correspondences=int(result.num_correspondences),
-            covariance=covariance, submap_index=submap.index, submaps_searched=len(submaps),
+            covariance=covariance, submap_index=submap.index, submaps_searched=aligned,
             submaps_screened=screened, search=region, candidates=[c[0] for c in candidates],
             registration_seconds=seconds, result=result,
         )
@@ -781,7 +874,7 @@ class Relocalizer:
             self._stats.last_confidence = localization.confidence
             self._stats.last_inliers = localization.num_inliers
             self._stats.last_registration_seconds = seconds
-            self._stats.last_submaps_searched = len(submaps)
+            self._stats.last_submaps_searched = aligned
             self._stats.last_submaps_screened = screened
             self._stats.last_search = region.reason
             self._stats.last_candidates = tuple(c.confidence for c in localization.candidates)

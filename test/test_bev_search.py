@@ -1,0 +1,101 @@
+"""cvsd_ros.bev_search: where in a map a scan's vertical structure fits.
+
+Expectations are known poses: a simulated town's sensor poses, and KITTI's official relative pose
+between two real scans (the map is scan 0 moved by a known rigid motion, the query is scan 1 in
+its own frame), so the position to find is computed here, not by the code under test.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cvsd_ros.bev_search import BevIndex, BevSettings, structure_grid
+from test_relocalizer import crop_query, yaw_transform
+
+
+def test_structure_grid_marks_structure_ground_and_unknown():
+    xyz = torch.tensor([[0.5, 0.5, 0.0], [0.5, 0.5, 2.0],     # cell (0, 0): spans 2 m -> structure
+                        [1.5, 0.5, 0.0], [1.6, 0.4, 0.3],     # cell (0, 1): spans 0.3 m -> ground
+                        [5.0, 5.0, 9.0]], dtype=torch.float64)  # outside the 2 x 3 grid
+    image = structure_grid(xyz, (0.0, 0.0), (2, 3), 1.0, min_span=1.0)
+    assert image.tolist() == [[1.0, -1.0, 0.0], [0.0, 0.0, 0.0]]
+
+
+def test_a_simulated_scan_is_placed_in_a_larger_town():
+    from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene, simulate_scan
+
+    scene = make_urban_scene(seed=5, size_m=160.0)
+    lidar = SpinningLidar(beams=32, horizontal_resolution_deg=0.5, max_range=50.0)
+    poses = scene.random_sensor_poses(14, seed=3)
+    town = make_map(scene, poses[:10], lidar, voxel_size=0.4)
+    index = BevIndex(town, BevSettings(radius=40.0))
+    errors = []
+    for k, T in enumerate(poses[10:]):
+        scan = simulate_scan(scene, lidar, T, seed=k)       # a live scan, not a crop of the map
+        best = index.locate(scan[np.linalg.norm(scan[:, :2], axis=1) < 40.0])[0]
+        errors.append(math.hypot(best.x - T[0, 3], best.y - T[1, 3]))
+    # Cells are 2 m: the right place is found to a few metres; a wrong one is tens of metres off.
+    assert sum(e < 4.0 for e in errors) >= 3, errors
+
+
+def test_a_real_kitti_scan_is_placed_against_another_real_scan(shared_data):
+    from cvsd_model.io import load_kitti_pairs, read_points
+
+    pair = next(p for p in load_kitti_pairs(shared_data / "kitti_odometry_00" / "pairs_velodyne_frame.txt")
+                if p.kind == "official" and (p.target_frame, p.source_frame) == (0, 1))
+    scan0, scan1 = read_points(pair.tgt), read_points(pair.src)
+    # The map: scan 0 moved by a known motion; the query's truth is that motion times T_0_1.
+    motion = yaw_transform(120.0, -35.0, 3.0, 2.1)
+    world = scan0.copy()
+    world[:, :3] = scan0[:, :3] @ motion[:3, :3].T + motion[:3, 3]
+    truth = motion @ pair.T_tgt_src
+    rng = np.random.default_rng(0)
+    index = BevIndex(world, BevSettings(radius=40.0))
+    found = index.locate(scan1[rng.random(len(scan1)) < 0.5])   # half the query points
+    assert math.hypot(found[0].x - truth[0, 3], found[0].y - truth[1, 3]) < 3.0
+    heading = math.atan2(truth[1, 0], truth[0, 0])
+    assert abs(math.remainder(found[0].yaw - heading, 2 * math.pi)) < math.radians(10.0)
+    # The other candidates are at least peak_separation away from the first.
+    assert all(math.hypot(c.x - found[0].x, c.y - found[0].y) >= 30.0 for c in found[1:])
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError, match="cell"):
+        BevSettings(cell=0.0)
+    with pytest.raises(ValueError, match="radius"):
+        BevSettings(radius=1.0, cell=2.0)
+    with pytest.raises(ValueError, match="finite points"):
+        BevIndex(np.full((10, 3), np.nan))
+
+
+def test_relocalizer_starts_the_fine_stage_at_places_and_at_the_odometry_prediction():
+    """Product recipe (fine stage on): two towns 100 m apart in 50 m tiles. The global query is
+    answered from a BEV place; the next one, with odometry, from the prediction, registering
+    nothing (both confident and right)."""
+    from cvsd_model.config import load_config
+    from cvsd_model.registration import Registrator
+    from cvsd_ros.relocalizer import MapSettings, QueryJob, Relocalizer
+    from test_relocalizer import make_town_map, pose_errors
+
+    recipe = load_config(Path(__file__).resolve().parents[1] / "config" / "relocalization.yaml",
+                         **{"matching.num_superpoints": 1024, "fpfh.voxel_size": 0.5})
+    assert recipe.fine.enabled
+    town_a = make_town_map(seed=3)
+    town_b = make_town_map(seed=4, offset=(100.0, 0.0))
+    relocalizer = Relocalizer(Registrator(recipe), MapSettings(0.3, 50.0, 0.0, 200), min_confidence=0.9,
+                              screen_keep=3, place_search=BevSettings(radius=30.0, peak_separation=15.0))
+    relocalizer.load_map(np.vstack([town_a, town_b]))
+    T_map_odom = yaw_transform(96.0, 2.0, 0.0, 0.3)
+    odometry = [yaw_transform(0.0, 0.0, 1.8, 0.0), yaw_transform(1.5, 0.2, 1.8, 0.05)]
+    results = []
+    for T_odom_base in odometry:
+        T_true = T_map_odom @ T_odom_base
+        results.append(relocalizer.localize(QueryJob(crop_query(town_b, T_true), T_odom_base=T_odom_base)))
+        rte, rre = pose_errors(results[-1].T_map_base, T_true)
+        assert results[-1].accepted and rte < 0.3 and rre < 1.0, (rte, rre, results[-1].confidence)
+    assert [r.search.reason for r in results] == ["global", "tracking"]
+    assert results[1].submaps_searched == 1 and results[1].result.fine["fitness"] > 0.9
