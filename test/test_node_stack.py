@@ -367,7 +367,11 @@ def test_latched_outputs_candidates_and_initialpose_out(context, town):
         assert late[0].header.stamp.sec == 42
         rte, rre = pose_errors(pose_to_matrix(late[0].pose), T_true)
         assert rte < 0.3 and rre < 1.0
-        assert len(candidates[0].poses) == 1 and candidates[0].header.frame_id == "map"
+        # Every candidate (the BEV places' fine-stage starts, any registrations), best first; their
+        # confidences, in the same order, in diagnostics.
+        confidences = diagnostic_values(node.diagnostic_status())["candidate_confidences"].split(", ")
+        assert len(candidates[0].poses) == len(confidences) >= 1 and candidates[0].header.frame_id == "map"
+        assert [float(c) for c in confidences] == sorted((float(c) for c in confidences), reverse=True)
         assert pose_errors(pose_to_matrix(candidates[0].poses[0]), pose_to_matrix(late[0].pose))[0] < 1e-6
         assert pose_errors(pose_to_matrix(initialposes[0].pose.pose), T_true)[0] < 0.3
         # Our own fix coming back through a shared initialpose topic is not taken as a hint.
