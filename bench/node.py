@@ -1013,7 +1013,7 @@ def place_search_markdown(r: dict) -> str:
     wrong = sum(1 for x in g + r["tracking"] if x["accepted"] and not x["success"])
     med = lambda xs: float(np.median(xs)) if xs else float("nan")  # noqa: E731
     lines = [
-        f"`{r['command']}` ({r['date']}, {r['machine']}; CPU flags: {r['cpu_flags']}; load average "
+        f"`{r['command']}` ({r['date']}, {r['machine']}; {r['cpu_flags']}; load average "
         f"{r['load_average'][0]:.1f} -> {r['load_average'][1]:.1f}, so times are upper bounds of an idle machine). "
         "The relocalizer as register_node runs it by default: FPFH descriptors through this project's pipeline "
         "with the product recipe `config/relocalization.yaml` (not CVSD-Reg), BEV place search "
