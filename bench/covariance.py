@@ -32,7 +32,7 @@ Pairs
   2 cm range noise), the node's query-vs-map situation.
 
 Registration: FPFH descriptors through this project's pose pipeline (Registrator, the paper's
-recipe unless --config), which is what register_node runs by default; NOT CVSD-Reg.
+recipe unless --config; register_node's default is config/relocalization.yaml); NOT CVSD-Reg.
 
     .venv/bin/python bench/covariance.py                         # writes docs/benchmarks.md (Covariance)
     .venv/bin/python bench/covariance.py --offsets 1 --sim 6 --no-write     # quick look
@@ -255,7 +255,7 @@ def markdown(report: dict) -> str:
     f = report["floors"]
     lines = [
         f"`bench/covariance.py` ({report['date']}, {report['machine']}). Registration: FPFH descriptors"
-        f" through this project's pose pipeline ({report['config']}), what register_node runs by default; not"
+        f" through this project's pose pipeline ({report['config']}); not"
         " CVSD-Reg. For each success (1 m / 2 deg) the 6-D error (translation in map axes, rotation vector"
         " of R_est R_ref^T) is checked against `relocalizer.pose_covariance` of that result plus"
         " `CovarianceFloor` (additive variances). \"6-dof\": inside the chi2_6 95 % ellipsoid (12.59);"

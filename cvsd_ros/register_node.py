@@ -87,7 +87,7 @@ from cvsd_model.config import INTENSITY_RULE_CHOICES, PRECISION_CHOICES, ConfigE
 from cvsd_model.io import CloudReadError, read_points
 from cvsd_model.registration import Registrator
 from cvsd_ros.bev_search import BevSettings
-from cvsd_ros.pointcloud2 import PointCloud2Error, cloud_to_array
+from cvsd_ros.pointcloud2 import PointCloud2Error, cloud_to_array, stamp_to_ns
 from cvsd_ros.relocalizer import (MODES, CovarianceFloor, FrameError, Localization, MapSettings, QueryJob, Relocalizer,
                                   SubmapMap)
 from cvsd_ros.tracking import Hint, OdometryBuffer, SearchSettings, yaw_of
@@ -844,7 +844,7 @@ class RegisterNode(LifecycleNode):
 
     def _odometry_at(self, stamp) -> tuple[Optional[np.ndarray], str]:
         source = self.odometry_source
-        stamp_ns = QueryJob(points=np.empty((0, 4)), stamp=stamp).stamp_ns
+        stamp_ns = stamp_to_ns(stamp) if stamp is not None else 0
         if source in ("topic", "auto") and time.monotonic() - self._odom_received_at < 2.0:
             T = self.odometry.at(stamp_ns)
             if T is not None or source == "topic":
@@ -912,8 +912,7 @@ class RegisterNode(LifecycleNode):
         except ValueError as exc:
             self._reject("rejected odometry", str(exc))
             return
-        stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-        self.odometry.add(stamp_ns, T)
+        self.odometry.add(stamp_to_ns(msg.header.stamp), T)
         self._odom_received_at = time.monotonic()
 
     def on_initialpose(self, msg: PoseWithCovarianceStamped) -> None:

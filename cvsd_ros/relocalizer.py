@@ -730,6 +730,8 @@ class Relocalizer:
             return [(submap, T_map_sensor, "prediction")]
         if bev is None:
             return []
+        query_near = np.hypot(job.points[:, 0], job.points[:, 1]) < 20.0
+        query_ground = float(np.percentile(job.points[query_near, 2], 5)) if query_near.any() else 0.0
         starts = []
         for place in bev.locate(job.points):
             if not region.is_global and math.hypot(place.x - region.centre_xy[0],
@@ -738,11 +740,9 @@ class Relocalizer:
             submap = min(current.submaps, key=lambda s: math.hypot(s.origin[0] - place.x, s.origin[1] - place.y))
             local = submap.points
             near = np.hypot(local[:, 0] + submap.origin[0] - place.x, local[:, 1] + submap.origin[1] - place.y) < 20.0
-            query_near = np.hypot(job.points[:, 0], job.points[:, 1]) < 20.0
             # Height: the ground under the place in the map, less the ground under the sensor in
             # the query (a LiDAR's own height is unknown here).
-            z = (np.percentile(local[near, 2], 5) + submap.origin[2] if near.any() else 0.0) - \
-                (np.percentile(job.points[query_near, 2], 5) if query_near.any() else 0.0)
+            z = (np.percentile(local[near, 2], 5) + submap.origin[2] if near.any() else 0.0) - query_ground
             T = np.eye(4)
             T[:2, :2] = [[math.cos(place.yaw), -math.sin(place.yaw)], [math.sin(place.yaw), math.cos(place.yaw)]]
             T[:3, 3] = [place.x, place.y, z]
