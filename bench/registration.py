@@ -354,7 +354,8 @@ class Ours(LibraryMethod):
     def diagnose(self, source, target, T_gt, T_est) -> dict:
         """Post-hoc (untimed) stage attribution of a failure: how many of the top-K
         correspondences are consistent with the reference pose vs with the estimate."""
-        src, tgt = self.reg.describe(source), self.reg.matching_target(self.reg.describe(target))
+        src = self.reg.describe(source, role="source")
+        tgt = self.reg.matching_target(self.reg.describe(target, role="target"))
         corr = self.reg.match(src, tgt)
         ps = src.points[corr.source_index].double().numpy()
         pt = tgt.points[corr.target_index].double().numpy()

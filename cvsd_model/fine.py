@@ -45,6 +45,7 @@ class FineTarget:
 
         self.cfg = cfg
         pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64)[:, :3])
+        self.points = pts  # (M, 3): the rows the KD-tree's indices refer to
         self.cloud = small_gicp.PointCloud(pts)
         self.tree = small_gicp.KdTree(self.cloud, num_threads=cfg.num_threads)
         small_gicp.estimate_normals_covariances(self.cloud, self.tree, num_neighbors=cfg.num_neighbors,

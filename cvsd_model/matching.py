@@ -48,6 +48,38 @@ def nearest_neighbours(similarity: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     return torch.arange(similarity.shape[0], device=similarity.device), similarity.argmax(dim=1)
 
 
+#: Similarity entries computed at once (16 MB of float32). A whole (M, N) matrix against a dense
+#: target (2048 x 40k, 330 MB) is fresh memory on every call, and its page faults cost more than
+#: the product itself; blocks this size are reused by the allocator. Measured on 2 cores,
+#: 2048 x 33 against 12.5k / 40k / 100k rows: 0.20 / 0.53 / 1.32 s whole, 0.09 / 0.25 / 0.75 s in blocks.
+SIMILARITY_BLOCK = 4 * 2**20
+
+
+def best_matches(source_features: torch.Tensor, target_features: torch.Tensor,
+                 mutual: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(source rows, target rows, their cosine similarity) of the nearest-neighbour pairs in
+    descriptor space: every source row's best target, kept where that target's best source is
+    the row (mutual; when fewer than 3 such pairs exist, every row's best: no pose fits
+    otherwise). The rule of mutual_nearest_neighbours(cosine_similarity(...)) without the whole
+    matrix: source rows in blocks, then the product of the picked target rows only. The pairs'
+    similarities are recomputed from the rows, so they carry gradients (Stage 2)."""
+    a = torch.nn.functional.normalize(source_features, dim=-1)
+    b = torch.nn.functional.normalize(target_features, dim=-1)
+    rows = max(1, SIMILARITY_BLOCK // max(1, b.shape[0]))
+    with torch.no_grad():
+        a_, b_ = a.detach(), b.detach()
+        best_target = torch.cat([(a_[i:i + rows] @ b_.T).argmax(dim=1) for i in range(0, a_.shape[0], rows)])
+        source_index = torch.arange(a_.shape[0], device=a_.device)
+        if mutual:
+            columns, slot = torch.unique(best_target, return_inverse=True)
+            best_source = (b_[columns] @ a_.T).argmax(dim=1)
+            keep = best_source[slot] == source_index
+            if int(keep.sum()) >= 3:
+                source_index, best_target = source_index[keep], best_target[keep]
+    similarity = (a[source_index] * b[best_target]).sum(dim=-1)
+    return source_index, best_target, similarity
+
+
 def select_top_k(
     source_index: torch.Tensor, target_index: torch.Tensor, similarity: torch.Tensor,
     weights: torch.Tensor, k: int,
@@ -67,12 +99,9 @@ def match_descriptors(source, target, top_k: int, mutual: bool, weight_fn) -> Co
     otherwise); w comes from `weight_fn(source, target, src_idx, tgt_idx)` (a backend's
     correspondence_weights). Inference (Registrator.match) and Stage-2 training call this.
     """
-    similarity = cosine_similarity(source.features, target.features)
-    pairs = mutual_nearest_neighbours(similarity) if mutual else nearest_neighbours(similarity)
-    if pairs[0].shape[0] < 3 and mutual:
-        pairs = nearest_neighbours(similarity)
-    weights = weight_fn(source, target, *pairs)
-    return select_top_k(*pairs, similarity[pairs], weights, top_k)
+    source_index, target_index, similarity = best_matches(source.features, target.features, mutual)
+    weights = weight_fn(source, target, source_index, target_index)
+    return select_top_k(source_index, target_index, similarity, weights, top_k)
 
 
 def expand_to_patches(

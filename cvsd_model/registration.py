@@ -67,6 +67,9 @@ class RegistrationResult:
         }
 
 
+#: What a cloud is described for (Registrator.describe).
+DESCRIBE_ROLES = ("map", "source", "target")
+
 #: Fine-stage targets a Registrator keeps prepared (cvsd_model.fine.FineTarget, by target tensor).
 FINE_CACHE = 16
 
@@ -120,19 +123,33 @@ class Registrator:
         # reused): a map described once, or its submaps, are prepared once each.
         self._fine_targets: dict[int, tuple[torch.Tensor, FineTarget]] = {}
 
-    def describe(self, points) -> Descriptors:
-        """Superpoint descriptors of one cloud; compute a map's once and reuse them."""
+    def describe(self, points, role: str = "map") -> Descriptors:
+        """Superpoint descriptors of one cloud; compute a map's once and reuse them. role "map"
+        (the default) describes it for either side of `register`; "source" / "target" only for
+        that side (DESCRIBE_ROLES: what this recipe's `register` reads there), which lets the
+        backend skip the rest (fpfh: a source's dense histograms, a dense-matched target's FPS)."""
+        if role not in DESCRIBE_ROLES:
+            raise ValueError(f"describe role must be one of {DESCRIBE_ROLES}, got {role!r}")
         pts = prepare_points(points, self.config.min_points, self.device)
         with torch.inference_mode():
-            return self.backend.describe(pts)
+            return self.backend.describe(pts, **self._role_needs(role))
+
+    def _role_needs(self, role: str) -> dict[str, bool]:
+        cfg = self.config
+        dense_target = cfg.matching.target_points == "dense"
+        if role == "source":  # its superpoints are matched; LGR patches read its dense features
+            return {"dense_features": cfg.lgr.patch_size > 0}
+        if role == "target":  # matched by its superpoints, or by every dense point
+            return {"superpoints": not dense_target, "dense_features": dense_target or cfg.lgr.patch_size > 0}
+        return {}
 
     def register(self, source, target) -> RegistrationResult:
         """T_target_source aligning `source` to `target` (clouds or Descriptors), no initial guess."""
         cfg = self.config
         timings: dict[str, float] = {}
         start = time.perf_counter()
-        src = self._described(source, "describe_source", timings)
-        tgt = self._described(target, "describe_target", timings)
+        src = self._described(source, "describe_source", timings, "source")
+        tgt = self._described(target, "describe_target", timings, "target")
 
         with torch.inference_mode():
             t0 = time.perf_counter()
@@ -231,12 +248,17 @@ class Registrator:
         return ransac_3pt(src_xyz, tgt_xyz, num_hypotheses=cfg.ransac.num_hypotheses, seed=cfg.seed,
                           chunk_size=cfg.ransac.chunk_size, **common)
 
-    def fine(self, src: Descriptors, tgt: Descriptors, transform: np.ndarray):
-        """The fine stage (cvsd_model.fine.fine_align): ICP of the source's dense points (its
-        superpoints without them) against the target's, from `transform`. The prepared target
-        is kept for later calls with the same target tensor (a map or submap described once; the
+    def fine_source(self, points) -> torch.Tensor:
+        """(P, 3) the points of a cloud that `fine` aligns, without describing it (for a start
+        pose from elsewhere: odometry, a place search): the backend's `fine_points`."""
+        pts = prepare_points(points, self.config.min_points, self.device)
+        with torch.inference_mode():
+            return self.backend.fine_points(pts)
+
+    def fine_target(self, tgt: Descriptors) -> FineTarget:
+        """The prepared fine-stage target of `tgt`'s dense points (its superpoints without them),
+        kept for later calls with the same tensor (a map or submap described once; the
         FINE_CACHE most recent targets)."""
-        source = src.extras.get("dense_points", src.points)
         target = tgt.extras.get("dense_points", tgt.points)
         entry = self._fine_targets.pop(id(target), None)
         if entry is None or entry[0] is not target:
@@ -244,7 +266,15 @@ class Registrator:
         self._fine_targets[id(target)] = entry  # most recent last
         while len(self._fine_targets) > FINE_CACHE:
             self._fine_targets.pop(next(iter(self._fine_targets)))
-        return fine_align(source.detach().cpu().double().numpy(), entry[1], transform, self.config.fine)
+        return entry[1]
+
+    def fine(self, src: Descriptors | torch.Tensor, tgt: Descriptors, transform: np.ndarray):
+        """The fine stage (cvsd_model.fine.fine_align): ICP of the source's dense points (its
+        superpoints without them; or `fine_source` points) against the target's, from
+        `transform`."""
+        source = src.extras.get("dense_points", src.points) if isinstance(src, Descriptors) else src
+        return fine_align(source.detach().cpu().double().numpy(), self.fine_target(tgt), transform,
+                          self.config.fine)
 
     def match(self, src: Descriptors, tgt: Descriptors) -> Correspondences:
         """The top-K superpoint correspondences by s = ReLU(C) * w that RANSAC receives."""
@@ -252,12 +282,12 @@ class Registrator:
         with torch.inference_mode():
             return match_descriptors(src, tgt, cfg.top_k, cfg.mutual, self.backend.correspondence_weights)
 
-    def _described(self, cloud, label: str, timings: dict[str, float]) -> Descriptors:
+    def _described(self, cloud, label: str, timings: dict[str, float], role: str) -> Descriptors:
         if isinstance(cloud, Descriptors):
             timings[label] = 0.0
             return cloud.to(self.device)
         t0 = time.perf_counter()
-        desc = self.describe(cloud)
+        desc = self.describe(cloud, role=role)
         timings[label] = time.perf_counter() - t0
         return desc
 

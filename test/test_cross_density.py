@@ -75,6 +75,41 @@ def test_open3d_fps_picks_the_same_points_as_torch_fps():
     assert set(index.tolist()) == set(reference.tolist())
 
 
+def test_fpfh_at_chosen_rows_equals_every_row_then_selected(shared_data):
+    from cvsd_model.descriptors.fpfh import compute_fpfh
+
+    cfg = load_config(RECIPE).fpfh
+    down = voxels(read_points(shared_data / "kitti_odometry_00" / "velodyne" / "000000.bin"), cfg.voxel_size)
+    rows = np.random.default_rng(1).choice(len(down), 500, replace=False)   # unsorted, as FPS gives them
+    rows = np.r_[rows, rows[:3]]                                            # and a repeat
+    np.testing.assert_array_equal(compute_fpfh(down, cfg, rows), compute_fpfh(down, cfg)[rows])
+
+
+@pytest.mark.parametrize("implementation", ["open3d", "torch"])
+def test_describing_for_one_side_of_register_changes_no_result(shared_data, implementation):
+    """register() describes its source without dense histograms and a dense-matched target without
+    FPS; the pose, confidence and inliers are those of clouds described in full ("map")."""
+    pair = kitti_pair(shared_data, 0, 3)
+    reg = Registrator(load_config(RECIPE), **{"fpfh.implementation": implementation})
+    offset = yaw_offset(150.0, 5.0, -4.9)
+    source = transform_points(offset, keep_every_nth_beam(read_points(pair.src), 4, 64)).astype(np.float32)
+    target = read_points(pair.tgt)
+    src, tgt = reg.describe(source, role="source"), reg.describe(target, role="target")
+    full_src, full_tgt = reg.describe(source), reg.describe(target)
+    assert "dense_features" not in src.extras and torch.equal(src.features, full_src.features)
+    assert torch.equal(tgt.points, full_tgt.extras["dense_points"])
+    assert torch.equal(tgt.features, full_tgt.extras["dense_features"])
+    a = reg.register(source, target)                 # describes by role
+    b = reg.register(full_src, full_tgt)
+    # (ICP's two-thread reductions may differ in the last bits between calls)
+    np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
+    assert a.num_inliers == b.num_inliers and a.confidence == pytest.approx(b.confidence, abs=1e-9)
+    rte, rre = relative_errors(a.transform, pair.T_tgt_src @ invert_transform(offset))
+    assert rte < 0.5 and rre < 1.0
+    with pytest.raises(ValueError, match="role"):
+        reg.describe(source, role="query")
+
+
 @pytest.mark.parametrize("name", ["kitti00_0_3", "ouster_os1_128_lb_n3_scan1_scan2"])
 def test_product_recipe_registers_a_16_beam_query_in_a_dense_map(shared_data, product, name):
     """Every 4th beam of the query (KITTI 64 -> 16 beams, Ouster 128 -> 32) against the full

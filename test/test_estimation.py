@@ -1,5 +1,6 @@
 """Matching, RANSAC and LGR on synthetic correspondences with known ground truth."""
 import numpy as np
+import pytest
 import torch
 
 from cvsd_model.estimation import distinct_best, local_geometric_refinement, overlap_fraction, ransac_3pt
@@ -162,6 +163,32 @@ def test_consistency_graph_candidates_are_distinct_and_best_first():
         for b in range(a):
             d_t, d_r = relative_errors(out.candidates[a].numpy(), out.candidates[b].numpy())
             assert d_t > 1.0 or d_r > 3.0
+
+
+@pytest.mark.parametrize("block", [None, 1000])
+def test_best_matches_are_the_full_matrix_rule_in_blocks(monkeypatch, block):
+    from cvsd_model import matching
+    from cvsd_model.matching import best_matches
+
+    if block:
+        monkeypatch.setattr(matching, "SIMILARITY_BLOCK", block)   # 1000 entries: 1 source row per block
+    gen = torch.Generator().manual_seed(3)
+    a, b = torch.randn(200, 33, generator=gen), torch.randn(3000, 33, generator=gen)
+    C = cosine_similarity(a, b)
+    i, j, sim = best_matches(a, b, mutual=True)
+    ri, rj = mutual_nearest_neighbours(C)
+    assert torch.equal(i, ri) and torch.equal(j, rj) and len(i) >= 3
+    torch.testing.assert_close(sim, C[ri, rj])
+    i, j, _ = best_matches(a, b, mutual=False)
+    assert torch.equal(i, torch.arange(200)) and torch.equal(j, C.argmax(dim=1))
+    # Fewer than 3 mutual pairs: every row's best (two source rows, both preferring column 0).
+    i, j, _ = best_matches(torch.tensor([[1.0, 0.0], [1.0, 0.1]]), torch.tensor([[1.0, 0.05], [0.0, 1.0]]), True)
+    assert i.tolist() == [0, 1] and j.tolist() == [0, 0]
+    # Gradients reach the features through the pairs' similarities (Stage 2 trains through them).
+    a.requires_grad_(True)
+    _, _, sim = best_matches(a, b, mutual=True)
+    sim.sum().backward()
+    assert a.grad is not None and float(a.grad.abs().sum()) > 0
 
 
 def test_mutual_nearest_neighbours_matches_the_full_column_argmax():

@@ -5,8 +5,9 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
-from cvsd_model.config import ConfigError, load_config
+from cvsd_model.config import DEFAULTS_FILE, ConfigError, load_config
 from cvsd_model.data.augment import random_yaw_offset
 from cvsd_model.geometry import invert_transform, relative_errors, rotation_about_axis, transform_points
 from cvsd_model.io import load_kitti_pairs, load_reference_pairs, read_points, write_points
@@ -55,6 +56,20 @@ def test_described_map_is_reused(shared_data, registrator):
     assert result.timings["describe_target"] == 0.0
     rte, rre = relative_errors(result.transform, pair.T_tgt_src)
     assert rte < 0.5 and rre < 1.0
+
+
+@pytest.mark.parametrize("implementation", ["open3d", "torch"])
+def test_fine_source_is_the_dense_points_describe_keeps(shared_data, implementation):
+    # A start pose from elsewhere (odometry, a place search) needs only the points the fine
+    # stage aligns; fine_source makes them without FPFH and must be exactly describe's.
+    points = read_points(shared_data / "kitti_odometry_00" / "velodyne" / "000000.bin")
+    reg = Registrator(load_config(DEFAULTS_FILE.parent / "relocalization.yaml"),
+                      **{"fpfh.implementation": implementation, "fpfh.max_range": 40.0})
+    dense = reg.describe(points).extras["dense_points"]
+    source = reg.fine_source(points)
+    assert source.shape == dense.shape and source.shape[0] > 5_000
+    assert torch.equal(source, dense)
+    assert float(torch.linalg.norm(source, dim=1).max()) <= 40.0 + 0.45
 
 
 def test_unrelated_clouds_get_low_confidence(shared_data, registrator):

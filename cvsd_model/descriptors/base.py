@@ -46,10 +46,26 @@ class DescriptorBackend:
     """Base class of descriptor backends; subclasses register themselves by `name`."""
 
     name: ClassVar[str] = ""
+    #: The recipe keys describe() reads: exact flattened keys, or section prefixes ending in
+    #: "." ("fpfh."). A map cache keys prepared maps on these only, so tuning the stages after
+    #: describe (matching, RANSAC, LGR, fine) does not describe a map again. None: every key.
+    describe_keys: ClassVar[tuple[str, ...] | None] = None
 
-    def describe(self, points: torch.Tensor) -> Descriptors:
-        """points: (N, 4) float32 x, y, z, intensity (finite). Returns superpoint descriptors."""
+    def describe(self, points: torch.Tensor, *, superpoints: bool = True, dense_features: bool = True) -> Descriptors:
+        """points: (N, 4) float32 x, y, z, intensity (finite). Returns superpoint descriptors.
+
+        superpoints / dense_features False: the caller reads no superpoints (a registration
+        target matched by its dense points) / no dense features (a registration's source); a
+        backend may skip computing them (fpfh does) or compute them anyway (cvsd). Without
+        superpoints every dense point is one: `points` / `features` are the dense rows."""
         raise NotImplementedError
+
+    def fine_points(self, points: torch.Tensor) -> torch.Tensor:
+        """(P, 3) the points of one cloud that the fine stage aligns: the dense points its
+        descriptors keep (describe's extras["dense_points"], else the superpoints). A backend
+        that can produce them without describing overrides this (fpfh: the voxel means)."""
+        described = self.describe(points)
+        return described.extras.get("dense_points", described.points)
 
     def correspondence_weights(
         self, source: Descriptors, target: Descriptors, src_idx: torch.Tensor, tgt_idx: torch.Tensor

@@ -62,6 +62,9 @@ def _farthest_point_sampling(points: torch.Tensor, num_samples: int) -> torch.Te
 
 @register_backend("cvsd")
 class CvsdBackend(DescriptorBackend):
+    # The checkpoint enters a map cache key by its contents (cvsd_ros.map_cache), not its path.
+    describe_keys = ("backend", "device", "cvsd.", "matching.num_superpoints")
+
     def __init__(self, config):
         cvsd = config.cvsd
         if not cvsd.checkpoint:
@@ -98,7 +101,9 @@ class CvsdBackend(DescriptorBackend):
         out.descriptors = F.normalize(out.descriptors.float(), dim=1)
         return out
 
-    def describe(self, points: torch.Tensor) -> Descriptors:
+    def describe(self, points: torch.Tensor, *, superpoints: bool = True, dense_features: bool = True) -> Descriptors:
+        # The network yields every voxel's descriptor at once, and the confidence head reads the
+        # superpoints' projections: both are always returned (the flags only permit skipping).
         with torch.inference_mode():
             out = self.encode(points)
             return superpoint_descriptors(self.network, out.descriptors, out.voxels.centroid,

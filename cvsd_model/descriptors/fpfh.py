@@ -15,63 +15,98 @@ from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, register
 from cvsd_model.sampling import farthest_point_sampling, voxel_downsample
 
 
-def compute_fpfh(xyz: np.ndarray, cfg) -> np.ndarray:
-    """(N, 3) float64 -> (N, 33) float32 FPFH histograms (Open3D, hybrid radius/KNN search)."""
+def compute_fpfh(xyz: np.ndarray, cfg, indices: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) float64 -> (N, 33) float32 FPFH histograms (Open3D, hybrid radius/KNN search); with
+    `indices`, only those rows' (K, 33), in the order given: the same values as computing every
+    row and selecting (each histogram still sums its neighbours' SPFH), at the cost of fewer."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=cfg.normal_max_nn))
-    feature = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.feature_radius, max_nn=cfg.feature_max_nn)
-    )
-    return np.asarray(feature.data, dtype=np.float32).T
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.feature_radius, max_nn=cfg.feature_max_nn)
+    if indices is None:
+        return np.asarray(o3d.pipelines.registration.compute_fpfh_feature(pcd, search).data, dtype=np.float32).T
+    # Open3D returns the rows of the distinct indices in ascending order.
+    unique, inverse = np.unique(np.asarray(indices, dtype=np.int64), return_inverse=True)
+    feature = o3d.pipelines.registration.compute_fpfh_feature(pcd, search, unique.tolist())
+    return np.asarray(feature.data, dtype=np.float32).T[inverse]
 
 
-def open3d_voxels_and_fps(xyz: np.ndarray, voxel_size: float, num_samples: int) -> tuple[np.ndarray, np.ndarray]:
-    """Open3D's voxel-grid means and farthest point sampling (C++; `fpfh.implementation: open3d`).
+def open3d_voxel_means(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(N, 3) float64 -> (V, 3) float64 Open3D voxel-grid means."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz)))
+    return np.asarray(pcd.voxel_down_sample(voxel_size).points)
 
-    (N, 3) float64 -> the voxel points (V, 3) float64 and the indices (S,) int64 of
-    min(num_samples, V) of them picked by FPS from index 0, the rule of
-    cvsd_model.sampling.farthest_point_sampling. Open3D returns the picked points, not their
-    indices; each is found back in the voxel points by an exact nearest-neighbour look-up.
-    """
+
+def open3d_fps_index(down: np.ndarray, num_samples: int) -> np.ndarray:
+    """(S,) int64 indices of min(num_samples, V) of the (V, 3) points picked by Open3D's farthest
+    point sampling from index 0, the rule of cvsd_model.sampling.farthest_point_sampling.
+    Open3D returns the picked points, not their indices; each is found back by an exact
+    nearest-neighbour look-up."""
     from scipy.spatial import cKDTree
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz)))
-    down = np.asarray(pcd.voxel_down_sample(voxel_size).points)
     num = min(int(num_samples), down.shape[0])
     picked = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(down))
                         .farthest_point_down_sample(num).points)
     _, index = cKDTree(down).query(picked)
-    return down, np.asarray(index, dtype=np.int64)
+    return np.asarray(index, dtype=np.int64)
+
+
+def open3d_voxels_and_fps(xyz: np.ndarray, voxel_size: float, num_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """Open3D's voxel-grid means and farthest point sampling (C++; `fpfh.implementation: open3d`):
+    (N, 3) float64 -> the voxel points (V, 3) float64 and the FPS indices (S,) int64."""
+    down = open3d_voxel_means(xyz, voxel_size)
+    return down, open3d_fps_index(down, num_samples)
 
 
 @register_backend("fpfh")
 class FpfhBackend(DescriptorBackend):
+    describe_keys = ("backend", "fpfh.", "matching.num_superpoints")
+
     def __init__(self, config):
         self.cfg = config.fpfh
         self.num_superpoints = config.matching.num_superpoints
 
-    def describe(self, points: torch.Tensor) -> Descriptors:
+    def _in_range(self, points: torch.Tensor) -> torch.Tensor:
         xyz = points[:, :3].detach().cpu().to(torch.float64)
         if self.cfg.max_range > 0:
             xyz = xyz[torch.linalg.norm(xyz, dim=1) <= self.cfg.max_range]
-        num = min(self.num_superpoints, xyz.shape[0])
+        return xyz
+
+    def fine_points(self, points: torch.Tensor) -> torch.Tensor:
+        """The voxel means describe() keeps as dense_points, without normals, FPFH or FPS."""
+        xyz = self._in_range(points)
         if self.cfg.implementation == "open3d":
-            down, index = open3d_voxels_and_fps(xyz.numpy(), self.cfg.voxel_size, num)
-            down, index = torch.from_numpy(down), torch.from_numpy(index)
+            down = torch.from_numpy(open3d_voxel_means(xyz.numpy(), self.cfg.voxel_size))
         else:
             down, _ = voxel_downsample(xyz, self.cfg.voxel_size)
-        features = torch.from_numpy(compute_fpfh(down.numpy(), self.cfg))
-        if self.cfg.implementation != "open3d":
-            index = farthest_point_sampling(down.to(torch.float32), min(self.num_superpoints, down.shape[0]))
-        feats = torch.nn.functional.normalize(features[index], dim=1)
+        return down.to(torch.float32).to(points.device)
+
+    def describe(self, points: torch.Tensor, *, superpoints: bool = True, dense_features: bool = True) -> Descriptors:
+        xyz = self._in_range(points)
+        num = min(self.num_superpoints, xyz.shape[0])
+        if self.cfg.implementation == "open3d":
+            down = torch.from_numpy(open3d_voxel_means(xyz.numpy(), self.cfg.voxel_size))
+            index = torch.from_numpy(open3d_fps_index(down.numpy(), num)) if superpoints else None
+        else:
+            down, _ = voxel_downsample(xyz, self.cfg.voxel_size)
+            index = farthest_point_sampling(down.to(torch.float32), min(self.num_superpoints, down.shape[0])) \
+                if superpoints else None
         # Points whose neighbourhood was empty get an all-zero histogram: after normalisation
         # they stay zero and match nothing (cosine 0 -> score 0).
+        normalize = torch.nn.functional.normalize
+        dense = normalize(torch.from_numpy(compute_fpfh(down.numpy(), self.cfg)), dim=1) \
+            if dense_features or index is None else None
+        if index is None:  # every voxel point is a superpoint
+            feats, index = dense, torch.arange(down.shape[0])
+        elif dense is not None:
+            feats = dense[index]
+        else:  # the superpoints' histograms only: a registration's source reads no others
+            feats = normalize(torch.from_numpy(compute_fpfh(down.numpy(), self.cfg, index.numpy())), dim=1)
+        extras = {"dense_points": down.to(torch.float32).to(points.device)}
+        if dense is not None:
+            extras["dense_features"] = dense.to(points.device)
         return Descriptors(
             points=down[index].to(torch.float32).to(points.device),
             features=feats.to(points.device),
             num_input_points=int(points.shape[0]),
-            extras={
-                "dense_points": down.to(torch.float32).to(points.device),
-                "dense_features": torch.nn.functional.normalize(features, dim=1).to(points.device),
-            },
+            extras=extras,
         )

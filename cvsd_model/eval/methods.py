@@ -163,17 +163,18 @@ class PipelineMethod(Method):
     def settings(self) -> dict[str, Any]:
         return {"config": self._settings}
 
-    def describe(self, frame):
-        """Descriptors of one frame (override for other descriptor sources)."""
-        return self.registrator.describe(_as_points(frame))
+    def describe(self, frame, role: str = "map"):
+        """Descriptors of one frame for `role` (Registrator.describe; override for other
+        descriptor sources)."""
+        return self.registrator.describe(_as_points(frame), role=role)
 
     def register(self, source, target) -> MethodOutput:
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        src = self.describe(source)
+        src = self.describe(source, "source")
         timings["describe_source"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        tgt = self.describe(target)
+        tgt = self.describe(target, "target")
         timings["describe_target"] = time.perf_counter() - t0
         result = self.registrator.register(src, tgt)
         for key, value in result.timings.items():
@@ -411,6 +412,6 @@ class Dinov2ProjectionMethod(PipelineMethod):
         return {"config": self._settings, "teacher": self.teacher.fingerprint,
                 "dense_voxel": self.dense_voxel}
 
-    def describe(self, frame):
+    def describe(self, frame, role: str = "map"):
         return lifted_descriptors(frame, self.teacher, self.config.matching.num_superpoints,
                                   self.dense_voxel)
