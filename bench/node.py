@@ -498,8 +498,8 @@ def _progress_registrator():
 
         progress = None
 
-        def describe(self, points):
-            out = super().describe(points)
+        def describe(self, points, **kwargs):
+            out = super().describe(points, **kwargs)
             if self.progress is not None:
                 self.progress.update(1)
             return out
@@ -521,7 +521,6 @@ def large_map_run(args) -> dict:
     from tqdm import tqdm
 
     torch.set_num_threads(args.threads)
-    from cvsd_model.registration import Registrator
     from cvsd_ros.map_cache import MapCache
     from dataclasses import replace
 
@@ -960,7 +959,7 @@ def place_search_run(args) -> dict:
     cache = MapCache(args.cache_dir / "maps", log=lambda m: print(m, flush=True))
     reloc = Relocalizer(registrator, settings, min_confidence=args.min_confidence, screen_keep=args.keep,
                         search=SearchSettings(), map_cache=cache, place_search=BevSettings())
-    report: dict = {"settings": LARGE_MAP_SETTINGS, "recipe_file": "config/relocalization.yaml", "keep": args.keep,
+    report: dict = {"settings": LARGE_MAP_SETTINGS, "recipe_file": "config/relocalization.yaml", "keep": args.keep, "exhaustive": args.exhaustive,
                     "min_confidence": args.min_confidence, "query_kind": args.query_kind, "threads": args.threads,
                     "size_m": args.size_m, "town_seed": args.town_seed, "map_points": int(len(map_points)),
                     "place_search": "bev " + repr(BevSettings())}
@@ -979,17 +978,9 @@ def place_search_run(args) -> dict:
         rte, rre = _errors(loc.T_map_base, T_true)
         row = {"query": k, "seconds": loc.registration_seconds, "rte_m": rte, "rre_deg": rre,
                "success": bool(rte <= 1.0 and rre <= 2.0), "accepted": loc.accepted, "confidence": loc.confidence,
-               "searched": loc.submaps_searched, "search": loc.search.reason}
+               "searched": loc.submaps_searched, "search": loc.search.reason, "timings": loc.timings}
         if k < args.exhaustive:
-            place, keep = reloc._bev, reloc.screen_keep
-            reloc._bev, reloc.screen_keep = None, 0
-            reloc.set_hint(None)
-            full = reloc.localize(QueryJob(points=points))
-            reloc._bev, reloc.screen_keep = place, keep
-            erte, erre = _errors(full.T_map_base, T_true)
-            row.update({"exhaustive_seconds": full.registration_seconds,
-                        "exhaustive_success": bool(erte <= 1.0 and erre <= 2.0 and full.accepted),
-                        "exhaustive_any_success": bool(erte <= 1.0 and erre <= 2.0)})
+            row.update(_every_submap(reloc, points, T_true))
         rows.append(row)
     report["global"] = rows
     track_points = _split(data["track_points"], data["track_sizes"])
@@ -1002,14 +993,40 @@ def place_search_run(args) -> dict:
             rte, rre = _errors(loc.T_map_base, data["track_true"][i])
             tracks.append({"track": j, "step": k, "search": loc.search.reason, "seconds": loc.registration_seconds,
                            "searched": loc.submaps_searched, "success": bool(rte <= 1.0 and rre <= 2.0),
-                           "accepted": loc.accepted, "verdict": loc.verdict})
+                           "accepted": loc.accepted, "verdict": loc.verdict, "timings": loc.timings})
+            if args.exhaustive_missed and loc.search.reason == "global" and not (loc.accepted and tracks[-1]["success"]):
+                tracks[-1].update(_every_submap(reloc, track_points[i], data["track_true"][i]))
+    if args.exhaustive_missed:
+        for row, points, T_true in zip(rows, queries, data["query_poses"]):
+            if not (row["accepted"] and row["success"]) and "exhaustive_success" not in row:
+                row.update(_every_submap(reloc, points, T_true))
     report["tracking"] = tracks
     return report
 
 
+def _every_submap(reloc, points, T_true) -> dict:
+    """The query registered against every submap (no place search, no screening), from no prior;
+    the relocalizer's search state is left as it was."""
+    from cvsd_ros.relocalizer import QueryJob
+
+    place, keep, policy = reloc._bev, reloc.screen_keep, reloc.policy
+    reloc._bev, reloc.screen_keep = None, 0
+    reloc.policy = type(policy)(policy.settings, policy.map_extent)
+    try:
+        full = reloc.localize(QueryJob(points=points))
+    finally:
+        reloc._bev, reloc.screen_keep, reloc.policy = place, keep, policy
+    erte, erre = _errors(full.T_map_base, T_true)
+    return {"exhaustive_seconds": full.registration_seconds,
+            "exhaustive_success": bool(erte <= 1.0 and erre <= 2.0 and full.accepted),
+            "exhaustive_any_success": bool(erte <= 1.0 and erre <= 2.0)}
+
+
 def place_search_markdown(r: dict) -> str:
     g, t = r["global"], [x for x in r["tracking"] if x["search"] == "tracking"]
-    ex = [x for x in g if "exhaustive_success" in x]
+    starts = [x for x in r["tracking"] if x["search"] == "global"]   # a track's scans before its first fix
+    ex = [x for x in g[:r.get("exhaustive", len(g))] if "exhaustive_success" in x]
+    missed = [x for x in g + starts if "exhaustive_success" in x and not (x["success"] and x["accepted"])]
     wrong = sum(1 for x in g + r["tracking"] if x["accepted"] and not x["success"])
     med = lambda xs: float(np.median(xs)) if xs else float("nan")  # noqa: E731
     lines = [
@@ -1027,14 +1044,36 @@ def place_search_markdown(r: dict) -> str:
         "| | value |", "|---|---:|",
         f"| global, no prior: success (accepted and within 1 m / 2 deg) | {sum(x['success'] and x['accepted'] for x in g)} / {len(g)} |",
         f"| global: time per query, median / max | {med([x['seconds'] for x in g]):.2f} / {max(x['seconds'] for x in g):.2f} s |",
-        f"| the same first {len(ex)} queries: place search / every submap registered | "
-        f"{sum(x['success'] and x['accepted'] for x in ex)} / {sum(x['exhaustive_success'] for x in ex)} of {len(ex)} |",
-        f"| every submap registered: time per query, median | {med([x['exhaustive_seconds'] for x in ex]):.1f} s |",
+        f"| tracks' scans before their first fix (global, no prior): success | "
+        f"{sum(x['success'] and x['accepted'] for x in starts)} / {len(starts)} "
+        f"(time median / max {med([x['seconds'] for x in starts]):.2f} / "
+        f"{max([x['seconds'] for x in starts] or [float('nan')]):.2f} s) |",
+    ]
+    if missed:
+        lines.append(f"| global queries the place search missed, registered against every submap: success | "
+                     f"{sum(x['exhaustive_success'] for x in missed)} / {len(missed)} "
+                     f"({med([x['exhaustive_seconds'] for x in missed]):.0f} s each) |")
+    if ex:
+        lines += [
+            f"| the same first {len(ex)} queries: place search / every submap registered | "
+            f"{sum(x['success'] and x['accepted'] for x in ex)} / {sum(x['exhaustive_success'] for x in ex)} "
+            f"of {len(ex)} |",
+            f"| every submap registered: time per query, median | {med([x['exhaustive_seconds'] for x in ex]):.1f} s |"]
+    lines += [
         f"| tracking with odometry: success | {sum(x['success'] and x['accepted'] for x in t)} / {len(t)} |",
         f"| tracking: time per query, median / max | {med([x['seconds'] for x in t]):.2f} / "
         f"{max([x['seconds'] for x in t] or [float('nan')]):.2f} s |",
         f"| accepted poses outside 1 m / 2 deg (all queries) | {wrong} |",
     ]
+    # Where the time goes (Localization.timings), median seconds per step over the queries that ran it.
+    for label, rows in (("global", g), ("tracking", t)):
+        steps = {}
+        for x in rows:
+            for name, value in (x.get("timings") or {}).items():
+                steps.setdefault(name, []).append(value)
+        if steps:
+            text = ", ".join(f"{name} {med(v):.2f} s ({len(v)} of {len(rows)})" for name, v in steps.items())
+            lines.append(f"| {label}: median per step (queries that ran it) | {text} |")
     return "\n".join(lines)
 
 
@@ -1079,6 +1118,9 @@ def main(argv: list[str] | None = None) -> int:
     large.add_argument("--queries", type=int, default=12, help="global queries (default 12)")
     large.add_argument("--exhaustive", type=int, default=4,
                        help="of those, how many are also registered against every submap (default 4)")
+    large.add_argument("--exhaustive-missed", action="store_true",
+                       help="--place-search: register every global query the place search did not answer "
+                            "(global set and track starts) against every submap")
     large.add_argument("--keep", type=int, default=3, help="screen_keep: submaps registered after screening")
     large.add_argument("--tracks", type=int, default=3)
     large.add_argument("--track-steps", type=int, default=4)

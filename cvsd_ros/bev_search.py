@@ -20,8 +20,12 @@ around the sensor and the map holds everywhere. This module finds where that pat
 Only positions matter here: the registration that follows is rotation invariant and finds the
 pose itself; the heading search only makes the position score sharp.
 
-Cost: headings x (FFT of the padded map image) -- 60 headings on a 1 km map at 2 m cells is
-60 x 2 FFTs of 560 x 560, well under a second on two cores.
+Cost: headings x 2 FFTs of the map image, padded to a size of factors 2, 3 and 5 (`fft_size`):
+the 1 km bench town at 2 m cells is 665 x 602 cells, FFT 675 x 625. Measured (bench/node.py
+town, 20 queries): the same places as the unpadded FFT; a two-level search (the whole map at 4 m
+cells, or at every second heading, then 2 m around the 10 best peaks) was 2-3x faster but lost
+the right place for 2 (every second heading) and 15-16 (4 m cells, pooled or rasterised) of the
+20 queries, so one level it is.
 """
 from __future__ import annotations
 
@@ -31,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["BevSettings", "BevIndex", "PlaceCandidate", "structure_grid"]
+__all__ = ["BevSettings", "BevIndex", "PlaceCandidate", "fft_size", "structure_grid"]
 
 
 @dataclass(frozen=True)
@@ -40,7 +44,12 @@ class BevSettings:
     min_span: float = 1.0           # [m] z extent of the points in a cell that makes it structure
     radius: float = 40.0            # [m] query points used, around the sensor
     yaw_step_deg: float = 6.0       # heading step of the kernels
-    candidates: int = 3             # peaks returned
+    # Peaks returned, best first. Where a town's structure is distinctive the right place is the
+    # first (17 of the 20 global queries of the bench's 1 km town, the others 2nd); on plainer
+    # streets it ranked 2nd-14th (8 of the 20 track queries: 2nd, 4th, 4th, 6th, 6th, 7th, 8th,
+    # 14th). The relocalizer stops at the first confident one, so the places after the first
+    # cost a fine stage each (~0.2 s) only where the first is not right.
+    candidates: int = 16
     peak_separation: float = 30.0   # [m] between two returned peaks
     yaw_chunk: int = 15             # headings per FFT batch (bounds memory)
 
@@ -82,6 +91,40 @@ def structure_grid(xyz: torch.Tensor, origin: tuple[float, float], shape: tuple[
     return image.view(height, width)
 
 
+def fft_size(n: int) -> int:
+    """The smallest n' >= n whose prime factors are 2, 3 and 5 (FFTs of such sizes are fast;
+    a map image of 2 x 3 x 97 cells is not)."""
+    size = max(1, int(n))
+    while True:
+        m = size
+        for p in (2, 3, 5):
+            while m % p == 0:
+                m //= p
+        if m == 1:
+            return size
+        size += 1
+
+
+def _query_kernels(near: torch.Tensor, yaws: torch.Tensor, cell: float, k: int, min_span: float) -> torch.Tensor:
+    """(Y, k, k) structure masks of the query points `near` (within the radius) for each heading,
+    the sensor at the centre cell (k // 2, k // 2); one scatter over every heading's points."""
+    half = k // 2
+    c, si = torch.cos(yaws)[:, None], torch.sin(yaws)[:, None]
+    x = c * near[None, :, 0] - si * near[None, :, 1]                      # (Y, N)
+    y = si * near[None, :, 0] + c * near[None, :, 1]
+    ix = torch.floor(x / cell + half + 0.5).long()
+    iy = torch.floor(y / cell + half + 0.5).long()
+    inside = (ix >= 0) & (ix < k) & (iy >= 0) & (iy < k)
+    heading = torch.arange(len(yaws))[:, None].expand_as(ix)
+    flat = ((heading * k + iy) * k + ix)[inside]
+    z = near[:, 2].float()[None].expand_as(x)[inside]
+    count = len(yaws) * k * k
+    zmax = torch.full((count,), -math.inf).scatter_reduce(0, flat, z, "amax")
+    zmin = torch.full((count,), math.inf).scatter_reduce(0, flat, z, "amin")
+    # Structure cells only: a query's own ground says nothing the map's ground does not.
+    return (torch.isfinite(zmax) & (zmax - zmin > min_span)).float().view(len(yaws), k, k)
+
+
 class BevIndex:
     """The map image and its FFT, built once per map (see the module docstring)."""
 
@@ -96,55 +139,41 @@ class BevIndex:
         lo = xyz[:, :2].min(dim=0).values.numpy() - pad
         hi = xyz[:, :2].max(dim=0).values.numpy() + pad
         self.origin = (float(lo[0]), float(lo[1]))
-        width = int(math.ceil((hi[0] - lo[0]) / s.cell))
-        height = int(math.ceil((hi[1] - lo[1]) / s.cell))
-        self.shape = (height, width)
+        self.shape = (int(math.ceil((hi[1] - lo[1]) / s.cell)), int(math.ceil((hi[0] - lo[0]) / s.cell)))
         self.image = structure_grid(xyz, self.origin, self.shape, s.cell, s.min_span)
-        self._image_fft = torch.fft.rfft2(self.image)
-
-    def _kernels(self, query_xyz: torch.Tensor, yaws: torch.Tensor) -> torch.Tensor:
-        """(Y, H, W) structure masks of the query for each heading, the sensor at cell (0, 0) of a
-        map-sized array (wrapped), so that correlation index = the sensor's map cell."""
-        s = self.settings
-        half = self.kernel_cells // 2
-        near = query_xyz[(query_xyz[:, :2] ** 2).sum(dim=1) <= s.radius ** 2]
-        kernels = torch.zeros((len(yaws),) + self.shape)
-        for k, yaw in enumerate(yaws.tolist()):
-            c, si = math.cos(yaw), math.sin(yaw)
-            rotated = near.clone()
-            rotated[:, 0] = c * near[:, 0] - si * near[:, 1]
-            rotated[:, 1] = si * near[:, 0] + c * near[:, 1]
-            local = structure_grid(rotated, (-(half + 0.5) * s.cell, -(half + 0.5) * s.cell),
-                                   (self.kernel_cells, self.kernel_cells), s.cell, s.min_span)
-            mask = (local > 0).float()
-            # Place the kernel so that its centre (the sensor) is at index (0, 0), wrapping around.
-            kernels[k] = torch.roll(torch.nn.functional.pad(
-                mask, (0, self.shape[1] - self.kernel_cells, 0, self.shape[0] - self.kernel_cells)),
-                shifts=(-half, -half), dims=(0, 1))
-        return kernels
+        # The correlation is circular over the FFT's size; the image's margin of a kernel's width
+        # of unknown (0) cells on every side keeps a kernel from wrapping onto the far edge.
+        self.fft_shape = (fft_size(self.shape[0]), fft_size(self.shape[1]))
+        self._image_fft = torch.fft.rfft2(self.image, s=self.fft_shape)
+        self._yaws = torch.arange(0.0, 2 * math.pi, math.radians(s.yaw_step_deg))
 
     def score_image(self, query_points: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """(best score per map cell, heading index of that score), both (H, W)."""
+        """(best score per map cell, heading index of that score), both (H, W): the score of
+        the sensor standing in that cell."""
         s = self.settings
         query = torch.as_tensor(np.asarray(query_points, dtype=np.float64)[:, :3])
         query = query[torch.isfinite(query).all(dim=1)]
-        yaws = torch.arange(0.0, 2 * math.pi, math.radians(s.yaw_step_deg))
-        best = torch.full(self.shape, -math.inf)
-        best_yaw = torch.zeros(self.shape, dtype=torch.long)
-        for start in range(0, len(yaws), s.yaw_chunk):
-            chunk = yaws[start:start + s.yaw_chunk]
-            kernels = self._kernels(query, chunk)
-            # corr[p] = sum_u K[u] * M[u + p]: the kernel's sensor cell placed on map cell p.
-            scores = torch.fft.irfft2(self._image_fft[None] * torch.conj(torch.fft.rfft2(kernels)), s=self.shape)
+        near = query[(query[:, :2] ** 2).sum(dim=1) <= s.radius ** 2]
+        kernels = _query_kernels(near, self._yaws, s.cell, self.kernel_cells, s.min_span)
+        best = torch.full(self.fft_shape, -math.inf)
+        best_yaw = torch.zeros(self.fft_shape, dtype=torch.long)
+        for start in range(0, len(self._yaws), s.yaw_chunk):
+            # corr[p] = sum_u K[u] * M[u + p]: the kernel's corner cell placed on map cell p.
+            spectrum = torch.conj(torch.fft.rfft2(kernels[start:start + s.yaw_chunk], s=self.fft_shape))
+            scores = torch.fft.irfft2(self._image_fft[None] * spectrum, s=self.fft_shape)
             value, index = scores.max(dim=0)
             better = value > best
             best = torch.where(better, value, best)
             best_yaw = torch.where(better, index + start, best_yaw)
-        self._yaws = yaws
+        # The sensor sits half a kernel from its corner: sensor cell q scores corr[q - half].
+        half = self.kernel_cells // 2
+        best = torch.roll(best, shifts=(half, half), dims=(0, 1))[:self.shape[0], :self.shape[1]]
+        best_yaw = torch.roll(best_yaw, shifts=(half, half), dims=(0, 1))[:self.shape[0], :self.shape[1]]
         return best, best_yaw
 
     def locate(self, query_points: np.ndarray) -> list[PlaceCandidate]:
-        """The `candidates` best sensor positions (map frame), best first."""
+        """The `candidates` best sensor positions (map frame), best first, at least
+        peak_separation apart."""
         s = self.settings
         best, best_yaw = self.score_image(query_points)
         separation = max(1, int(round(s.peak_separation / s.cell)))

@@ -4,10 +4,11 @@ A prepared map (`relocalizer.SubmapMap`: its submaps with their local points and
 `Descriptors`) is stored under a key built from everything that decides its contents:
 
 - the map fingerprint (`relocalizer.map_fingerprint`: the input points' bytes and MapSettings);
-- the full flattened registration recipe (`cvsd_model.config.flatten(registrator.config)`).
-  Every key is included, also those that do not change descriptors today (RANSAC, LGR): a
-  recipe change costs one describe, and a later pipeline change that makes describe read
-  another key cannot silently serve stale descriptors;
+- the recipe keys the backend's describe reads (`DescriptorBackend.describe_keys`: fpfh's
+  section, the superpoint count; a backend that declares none: every flattened key). Tuning
+  matching, RANSAC, LGR or the fine stage does not describe a 1 km map again (30 min here);
+  a change of describe code changes the code hash below, and whoever makes describe read a new
+  key declares it next to that code;
 - what computed the descriptors: the backend's name and the SHA-256 of the source files of
   its module (`cvsd_model/descriptors/<backend>.py`, `base.py`, `sampling.py`), the Open3D and
   torch versions, and the cvsd backend's precision decision (bfloat16 and float32 features
@@ -140,7 +141,9 @@ def _jsonable(value: Any) -> Any:
 def key_parts(fingerprint: str, registrator: Any) -> dict[str, Any]:
     """Everything the cache key is a hash of, in clear (stored in meta.json and compared on load)."""
     config = registrator.config
-    recipe = {k: _jsonable(v) for k, v in sorted(flatten(config).items())}
+    keys = getattr(registrator.backend, "describe_keys", None)
+    recipe = {k: _jsonable(v) for k, v in sorted(flatten(config).items())
+              if keys is None or any(k == key or (key.endswith(".") and k.startswith(key)) for key in keys)}
     checkpoint = None
     if config.backend == "cvsd":
         checkpoint = checkpoint_identity(config.cvsd.checkpoint)

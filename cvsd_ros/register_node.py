@@ -24,8 +24,9 @@ Publications
                                                (latched: transient_local, depth 1)
     ~/pose_with_covariance  geometry_msgs/PoseWithCovarianceStamped  (latched) covariance from the
                                                inlier geometry plus the covariance floors
-    ~/candidates            geometry_msgs/PoseArray  every registered submap's pose, best first
-                                               (latched); their confidences in ~/attempts
+    ~/candidates            geometry_msgs/PoseArray  every pose tried, best first: fine-stage
+                                               starts (up to the first confident one) and
+                                               registered submaps (latched); confidences in ~/attempts
     ~/attempts              diagnostic_msgs/DiagnosticArray  every registration, accepted or not,
                                                under the query's header: verdict, confidence, pose
     ~/confidence            std_msgs/Float32   confidence of every registration
@@ -945,10 +946,12 @@ class RegisterNode(LifecycleNode):
         ticket = self.relocalizer.request_relocalize()
         timeout = self._value("relocalize_timeout")
         if self.relocalizer.map is None and not self.relocalizer.stats().map_describing:
+            self.relocalizer.withdraw(ticket)
             response.success = False
             response.message = f"no map yet (waiting on '{self.map_sub.topic_name}' or map_path)"
             return response
         if not ticket.wait(timeout):
+            self.relocalizer.withdraw(ticket)
             response.success = False
             response.message = (f"no query registered within relocalize_timeout {timeout} s "
                                 f"(waiting on '{self.query_sub.topic_name}')")

@@ -440,9 +440,12 @@ class Localization:
     submaps_searched: int        # aligned against: registered (RANSAC + LGR) or fine stage from a start
     submaps_screened: int        # considered (screened when more than screen_keep)
     search: SearchRegion
-    candidates: list[Candidate]  # every registered submap's result, best first
-    registration_seconds: float  # describe query + screen + register
+    candidates: list[Candidate]  # every pose tried (fine-stage starts, registrations), best first
+    registration_seconds: float  # the whole search: starts, fine stage, describe, screen, register
     result: RegistrationResult | None = None
+    #: Seconds per step of the search: "starts" (place search or prediction), "fine_starts" (the
+    #: fine stage from them), and when no start settled it "describe", "screen", "register".
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -749,26 +752,26 @@ class Relocalizer:
             starts.append((submap, T, "place"))
         return starts
 
-    def _fine_candidate(self, query, submap: Submap, T_map_sensor0: np.ndarray, T_sensor_base: np.ndarray,
-                        region: SearchRegion):
-        """The recipe's fine stage from a start pose: (Candidate, result-like, submap, T_map_sensor)."""
+    def _fine_candidate(self, source: torch.Tensor, submap: Submap, T_map_sensor0: np.ndarray,
+                        T_sensor_base: np.ndarray, region: SearchRegion):
+        """The recipe's fine stage from a start pose, `source` = Registrator.fine_source of the
+        query: (Candidate, result-like, submap, T_map_sensor)."""
         from cvsd_model.fine import fitness_confidence
 
         T0 = T_map_sensor0.copy()
         T0[:3, 3] -= submap.origin
-        fine = self.registrator.fine(query, submap.descriptors, T0)
+        fine = self.registrator.fine(source, submap.descriptors, T0)
         cfg = self.registrator.config.fine
         confidence = fitness_confidence(fine.fitness, cfg.fitness_midpoint, cfg.fitness_scale)
-        src = query.extras.get("dense_points", query.points).detach().cpu().double().numpy()
-        tgt = submap.descriptors.extras.get("dense_points", submap.descriptors.points).detach().cpu().double().numpy()
-        moved = src @ fine.transform[:3, :3].T + fine.transform[:3, 3]
-        from scipy.spatial import cKDTree
-
-        distance, index = cKDTree(tgt).query(moved, distance_upper_bound=cfg.inlier_distance)
-        inlier = np.isfinite(distance)
+        src = source.detach().cpu().double().numpy()
+        target = self.registrator.fine_target(submap.descriptors)  # prepared by fine(): its KD-tree
+        moved = np.ascontiguousarray(src @ fine.transform[:3, :3].T + fine.transform[:3, 3])
+        index, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=cfg.num_threads)
+        inlier = np.asarray(sq) < cfg.inlier_distance ** 2
+        tgt = target.points[np.asarray(index)[inlier]]
         result = RegistrationResult(
             transform=fine.transform, confidence=confidence, num_correspondences=int(src.shape[0]),
-            num_inliers=int(inlier.sum()), inlier_source_points=src[inlier], inlier_target_points=tgt[index[inlier]],
+            num_inliers=int(inlier.sum()), inlier_source_points=src[inlier], inlier_target_points=tgt,
             fine={"fitness": fine.fitness, "rmse": fine.rmse, "start_fitness": fine.start_fitness,
                   "accepted": float(fine.accepted)})
         T_map_sensor = np.asarray(fine.transform, dtype=np.float64).copy()
@@ -797,26 +800,57 @@ class Relocalizer:
         start = time.perf_counter()
         threshold = self._min_confidence
         try:
-            query = self.registrator.describe(job.points)
             candidates: list[tuple[Candidate, RegistrationResult, Submap, np.ndarray]] = []
             failures = []
             T_sensor_base = se3_inverse(job.T_base_sensor)
             # A start pose (odometry's prediction, or a place from the BEV search) and the fine
-            # stage answer most queries at a fraction of a registration's cost; the registration
-            # below runs when none of them is confident and agrees with the prediction.
+            # stage answer most queries at a fraction of a registration's cost: they need only
+            # the query's voxel points, not its descriptors. The query is described, and
+            # registered, only when no start is confident and agrees with the prediction.
             bev = self._bev
-            for submap, T0, _ in self._start_poses(current, region, job, bev):
-                candidates.append(self._fine_candidate(query, submap, T0, T_sensor_base, region))
-            settled = any(c[0].confidence >= threshold and c[0].agrees for c in candidates)
-            submaps, screened = ([], len(current.select(region))) if settled else \
-                self._search_submaps(current, region, query)
-            if bev is not None and not settled and region.reason != "tracking":
-                # The BEV places' submaps, then the descriptor screen's, up to screen_keep.
+            timings: dict[str, float] = {}
+            mark = time.perf_counter()
+
+            def lap(name: str) -> None:
+                nonlocal mark
+                now = time.perf_counter()
+                timings[name] = timings.get(name, 0.0) + now - mark
+                mark = now
+
+            starts = self._start_poses(current, region, job, bev)
+            lap("starts")
+            settled = False
+            if starts:
+                source = self.registrator.fine_source(job.points)
+                # Best place first; the first confident start that agrees settles the query (the
+                # fitness behind its confidence does not rank two right poses, and the places
+                # after it cost a fine stage each).
+                for submap, T0, _ in starts:
+                    candidates.append(self._fine_candidate(source, submap, T0, T_sensor_base, region))
+                    if candidates[-1][0].confidence >= threshold and candidates[-1][0].agrees:
+                        settled = True
+                        break
+                lap("fine_starts")
+            if settled:
+                submaps, screened = [], len(current.select(region))
+            else:
+                query = self.registrator.describe(job.points, role="source")
+                lap("describe")
                 keep = max(self.screen_keep, 1)
-                ordered: dict[int, Submap] = {}
-                for submap in [c[2] for c in candidates] + submaps:
-                    ordered.setdefault(submap.index, submap)
-                submaps = list(ordered.values())[:keep]
+                places: dict[int, Submap] = {}
+                if region.reason != "tracking":
+                    for submap in (c[2] for c in candidates):  # the BEV places' submaps, best first
+                        places.setdefault(submap.index, submap)
+                if len(places) >= keep:
+                    submaps, screened = list(places.values())[:keep], len(current.select(region))
+                else:
+                    # Then the descriptor screen's (it compares the query with every submap).
+                    submaps, screened = self._search_submaps(current, region, query)
+                    for submap in submaps:
+                        places.setdefault(submap.index, submap)
+                    submaps = list(places.values())[:keep] if bev is not None and region.reason != "tracking" \
+                        else submaps
+                lap("screen")
             for submap in submaps:
                 if self._closed:
                     raise Cancelled("registration abandoned")
@@ -831,6 +865,8 @@ class Relocalizer:
                 candidate = Candidate(T_map_base, float(result.confidence), int(result.num_inliers),
                                       submap.index, region.agrees(T_map_base))
                 candidates.append((candidate, result, submap, T_map_sensor))
+            if submaps:
+                lap("register")
             if not candidates:
                 detail = failures[0] if failures else "no submap within the search region"
                 raise ValueError(f"registration failed against all {len(submaps)} searched submaps: {detail}")
@@ -866,7 +902,7 @@ class Relocalizer:
             num_inliers=best.num_inliers, num_correspondences=int(result.num_correspondences),
             covariance=covariance, submap_index=submap.index, submaps_searched=aligned,
             submaps_screened=screened, search=region, candidates=[c[0] for c in candidates],
-            registration_seconds=seconds, result=result,
+            registration_seconds=seconds, result=result, timings=timings,
         )
         with self._lock:
             self._stats.queries_registered += 1
@@ -931,6 +967,15 @@ class Relocalizer:
             self._relocalize_requested = True
             self._tickets.append(ticket)
         return ticket
+
+    def withdraw(self, ticket: RelocalizeTicket) -> None:
+        """Forget a ticket nobody waits for any more (its caller gave up); the search stays widened."""
+        with self._lock:
+            self._tickets = [t for t in self._tickets if t is not ticket]
+
+    def pending_tickets(self) -> int:
+        with self._lock:
+            return len(self._tickets)
 
     @property
     def relocalize_requested(self) -> bool:

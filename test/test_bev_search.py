@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from cvsd_ros.bev_search import BevIndex, BevSettings, structure_grid
+from cvsd_ros.bev_search import BevIndex, BevSettings, fft_size, structure_grid
 from test_relocalizer import crop_query, yaw_transform
 
 
@@ -23,6 +23,42 @@ def test_structure_grid_marks_structure_ground_and_unknown():
                         [5.0, 5.0, 9.0]], dtype=torch.float64)  # outside the 2 x 3 grid
     image = structure_grid(xyz, (0.0, 0.0), (2, 3), 1.0, min_span=1.0)
     assert image.tolist() == [[1.0, -1.0, 0.0], [0.0, 0.0, 0.0]]
+
+
+def test_fft_size_is_the_next_size_with_factors_two_three_five():
+    # 97 and 582 = 2 x 3 x 97 are slow FFT sizes; 100 = 2^2 5^2 and 600 = 2^3 3 5^2 are not.
+    assert [fft_size(n) for n in (1, 7, 97, 582, 600, 1025)] == [1, 8, 100, 600, 600, 1080]
+
+
+def test_score_image_counts_structure_hits_minus_ground_hits_at_every_heading():
+    # The FFT correlation against the score written out: for the sensor in cell q at heading
+    # yaw, the query's structure cells rotated by yaw and moved to q, each scoring the map
+    # image's value there (+1 structure, -1 ground, 0 unknown); best over headings.
+    rng = np.random.default_rng(4)
+    settings = BevSettings(cell=2.0, radius=12.0, yaw_step_deg=30.0)
+    ground = np.c_[rng.uniform(0, 60, (4000, 2)), rng.normal(0, 0.05, 4000)]
+    posts = np.concatenate([np.c_[np.full((20, 2), xy) + rng.normal(0, 0.2, (20, 2)), np.linspace(0, 3, 20)]
+                            for xy in rng.uniform(5, 55, (25, 2))])
+    index = BevIndex(np.concatenate([ground, posts]), settings)
+    query = np.concatenate([ground[:800] - [30, 30, 0], posts[:200] - [30, 30, 0]])
+    best, _ = index.score_image(query)
+    image = index.image.numpy()
+    half = index.kernel_cells // 2
+    near = query[np.hypot(query[:, 0], query[:, 1]) <= settings.radius]
+    for row, col in [(30, 30), (21, 40), (35, 18), (half, half)]:
+        expected = -np.inf
+        for yaw in np.arange(0.0, 2 * np.pi, np.radians(settings.yaw_step_deg)):
+            c, s = np.cos(yaw), np.sin(yaw)
+            x, y = c * near[:, 0] - s * near[:, 1], s * near[:, 0] + c * near[:, 1]
+            cells: dict[tuple[int, int], list[float]] = {}
+            for i, j, z in zip(np.floor(y / 2.0 + half + 0.5).astype(int), np.floor(x / 2.0 + half + 0.5).astype(int),
+                               near[:, 2]):
+                cells.setdefault((i, j), []).append(z)
+            structure = [(i, j) for (i, j), zs in cells.items() if max(zs) - min(zs) > settings.min_span]
+            total = sum(image[row - half + i, col - half + j] for i, j in structure
+                        if 0 <= row - half + i < image.shape[0] and 0 <= col - half + j < image.shape[1])
+            expected = max(expected, total)
+        assert float(best[row, col]) == pytest.approx(expected, abs=1e-3), (row, col)
 
 
 def test_a_simulated_scan_is_placed_in_a_larger_town():
@@ -99,3 +135,7 @@ def test_relocalizer_starts_the_fine_stage_at_places_and_at_the_odometry_predict
         assert results[-1].accepted and rte < 0.3 and rre < 1.0, (rte, rre, results[-1].confidence)
     assert [r.search.reason for r in results] == ["global", "tracking"]
     assert results[1].submaps_searched == 1 and results[1].result.fine["fitness"] > 0.9
+    # A confident start settles the query: it is never described (FPFH) nor registered.
+    for r in results:
+        assert set(r.timings) == {"starts", "fine_starts"}, r.timings
+        assert sum(r.timings.values()) <= r.registration_seconds + 1e-6

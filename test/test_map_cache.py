@@ -89,9 +89,16 @@ def test_key_changes_with_points_settings_recipe_and_not_otherwise(map_points, r
     other_settings = MapSettings(0.3, 30.0, 12.0, 200)
     assert cache_key(map_fingerprint(map_points, other_settings), registrator).digest != base.digest
     for override in ({"fpfh.feature_radius": 2.0}, {"matching.num_superpoints": 300},
-                     {"ransac.num_hypotheses": 1000}):
+                     {"fpfh.implementation": "open3d"}):
         other = Registrator(**{**FAST, **override})
         assert cache_key(fingerprint, other).digest != base.digest, override
+    # Stages after describe read the descriptors, they do not change them: the same entry.
+    for override in ({"ransac.num_hypotheses": 1000}, {"fine.max_iterations": 5}, {"lgr.patch_size": 0},
+                     {"matching.top_k": 64}, {"coarse.estimator": "consistency"}):
+        other = Registrator(**{**FAST, **override})
+        assert cache_key(fingerprint, other).digest == base.digest, override
+        a, b = registrator.describe(map_points[:3000]), other.describe(map_points[:3000])
+        assert torch.equal(a.features, b.features) and torch.equal(a.extras["dense_points"], b.extras["dense_points"])
 
 
 def test_key_follows_checkpoint_contents_not_path(tmp_path, map_points, monkeypatch):

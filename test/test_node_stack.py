@@ -297,7 +297,10 @@ def test_odometry_topic_centres_the_search(context):
             node.on_query(array_to_cloud(crop_query(town_b, T_map_base), "base_link", stamp))
             assert node.relocalizer.wait_idle(60)
         assert [r.search.reason for r in results] == ["global", "tracking"]
-        assert results[0].submaps_searched == submaps and results[1].submaps_searched == 1
+        # The first search covers the whole map (the first confident place settles it); the
+        # second only the submap odometry predicts.
+        assert results[0].search.is_global and results[0].submaps_screened == submaps
+        assert results[1].submaps_searched == 1 and results[1].submaps_screened < submaps
         for r, T_odom_base in zip(results, poses_odom):
             rte, rre = pose_errors(r.T_map_base, T_map_odom @ T_odom_base)
             assert r.accepted and rte < 0.3 and rre < 1.0

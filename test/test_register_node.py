@@ -305,6 +305,24 @@ def test_on_demand_relocalize_and_initialpose(context, town):
         node.destroy_node()
 
 
+def test_relocalize_without_a_map_or_a_query_answers_and_leaves_no_ticket(context, town):
+    node = build_node(context, FAST_PARAMS + [Parameter("relocalize_timeout", value=0.3)])
+    try:
+        response = node.on_relocalize(Trigger.Request(), Trigger.Response())
+        assert not response.success and response.message.startswith("no map yet"), response.message
+        assert node.relocalizer.pending_tickets() == 0
+        node.on_map(array_to_cloud(town, "map"))
+        assert node.relocalizer.wait_idle(60)
+        start = time.monotonic()
+        response = node.on_relocalize(Trigger.Request(), Trigger.Response())
+        assert not response.success and "relocalize_timeout 0.3" in response.message, response.message
+        assert 0.25 < time.monotonic() - start < 5.0
+        # A caller that gave up is not answered later by an unrelated registration.
+        assert node.relocalizer.pending_tickets() == 0
+    finally:
+        node.destroy_node()
+
+
 def test_map_in_another_frame_is_rejected(context, town):
     node = build_node(context, FAST_PARAMS, start_worker=False)
     try:

@@ -94,9 +94,9 @@ class CountingRegistrator(Registrator):
         self.gate.set()
         self.started = threading.Semaphore(0)
 
-    def describe(self, points):
+    def describe(self, points, **kwargs):
         self.describe_calls += 1
-        return super().describe(points)
+        return super().describe(points, **kwargs)
 
     def register(self, source, target):
         self.started.release()
@@ -553,11 +553,11 @@ def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town)
             self.hold = threading.Event()
             self.holding = threading.Event()
 
-        def describe(self, points):
+        def describe(self, points, **kwargs):
             if threading.current_thread().name == "relocalizer-map" and self.hold.is_set():
                 self.holding.set()
                 assert self.hold_release.wait(60)
-            return super().describe(points)
+            return super().describe(points, **kwargs)
 
     registrator = SlowMapRegistrator(**FAST_RECIPE)
     registrator.hold_release = threading.Event()
