@@ -61,10 +61,14 @@ def best_matches(source_features: torch.Tensor, target_features: torch.Tensor,
     descriptor space: every source row's best target, kept where that target's best source is
     the row (mutual; when fewer than 3 such pairs exist, every row's best: no pose fits
     otherwise). The rule of mutual_nearest_neighbours(cosine_similarity(...)) without the whole
-    matrix: source rows in blocks, then the product of the picked target rows only. The pairs'
-    similarities are recomputed from the rows, so they carry gradients (Stage 2)."""
+    matrix: source rows in blocks, then the product of the picked target rows only (the two
+    products may round a near-tie differently from one whole matrix). The pairs' similarities
+    are recomputed from the rows, so they carry gradients (Stage 2)."""
     a = torch.nn.functional.normalize(source_features, dim=-1)
     b = torch.nn.functional.normalize(target_features, dim=-1)
+    if a.shape[0] == 0 or b.shape[0] == 0:  # no pairs; register() reports too few correspondences
+        empty = torch.zeros(0, dtype=torch.long, device=a.device)
+        return empty, empty, a.new_zeros(0)
     rows = max(1, SIMILARITY_BLOCK // max(1, b.shape[0]))
     with torch.no_grad():
         a_, b_ = a.detach(), b.detach()

@@ -438,7 +438,7 @@ class Localization:
     covariance: np.ndarray       # (6, 6) of T_map_base, see pose_covariance and covariance_at_base
     submap_index: int
     submaps_searched: int        # aligned against: registered (RANSAC + LGR) or fine stage from a start
-    submaps_screened: int        # considered (screened when more than screen_keep)
+    submaps_screened: int        # in the search region (the descriptor screen compares them when it runs)
     search: SearchRegion
     candidates: list[Candidate]  # every pose tried (fine-stage starts, registrations), best first
     registration_seconds: float  # the whole search: starts, fine stage, describe, screen, register
@@ -768,7 +768,7 @@ class Relocalizer:
         moved = np.ascontiguousarray(src @ fine.transform[:3, :3].T + fine.transform[:3, 3])
         index, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=cfg.num_threads)
         inlier = np.asarray(sq) < cfg.inlier_distance ** 2
-        tgt = target.points[np.asarray(index)[inlier]]
+        tgt = target.points[np.asarray(index, dtype=np.int64)[inlier]]
         result = RegistrationResult(
             transform=fine.transform, confidence=confidence, num_correspondences=int(src.shape[0]),
             num_inliers=int(inlier.sum()), inlier_source_points=src[inlier], inlier_target_points=tgt,
@@ -819,9 +819,15 @@ class Relocalizer:
 
             starts = self._start_poses(current, region, job, bev)
             lap("starts")
-            settled = False
+            settled, query = False, None
             if starts:
-                source = self.registrator.fine_source(job.points)
+                if self.registrator.fine_source_is_cheap:
+                    source = self.registrator.fine_source(job.points)
+                else:  # (cvsd) the fine points come with the descriptors: describe once
+                    query = self.registrator.describe(job.points, role="source")
+                    source = query.extras.get("dense_points", query.points)
+                if source.shape[0] == 0:  # nothing left to align (e.g. all beyond fpfh.max_range)
+                    starts = []
                 # Best place first; the first confident start that agrees settles the query (the
                 # fitness behind its confidence does not rank two right poses, and the places
                 # after it cost a fine stage each).
@@ -834,10 +840,14 @@ class Relocalizer:
             if settled:
                 submaps, screened = [], len(current.select(region))
             else:
-                query = self.registrator.describe(job.points, role="source")
+                if query is None:
+                    query = self.registrator.describe(job.points, role="source")
                 lap("describe")
                 keep = max(self.screen_keep, 1)
                 places: dict[int, Submap] = {}
+                # No start settled it: register the places' submaps (a registration can find the
+                # pose in a place's submap where ICP from the BEV pose could not); a place the BEV
+                # search did not return is not searched here, the next scan searches again.
                 if region.reason != "tracking":
                     for submap in (c[2] for c in candidates):  # the BEV places' submaps, best first
                         places.setdefault(submap.index, submap)

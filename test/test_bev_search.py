@@ -122,7 +122,15 @@ def test_relocalizer_starts_the_fine_stage_at_places_and_at_the_odometry_predict
     assert recipe.fine.enabled
     town_a = make_town_map(seed=3)
     town_b = make_town_map(seed=4, offset=(100.0, 0.0))
-    relocalizer = Relocalizer(Registrator(recipe), MapSettings(0.3, 50.0, 0.0, 200), min_confidence=0.9,
+    class CountingRegistrator(Registrator):
+        roles: list = []
+
+        def describe(self, points, role="map"):
+            self.roles.append(role)
+            return super().describe(points, role=role)
+
+    registrator = CountingRegistrator(recipe)
+    relocalizer = Relocalizer(registrator, MapSettings(0.3, 50.0, 0.0, 200), min_confidence=0.9,
                               screen_keep=3, place_search=BevSettings(radius=30.0, peak_separation=15.0))
     relocalizer.load_map(np.vstack([town_a, town_b]))
     T_map_odom = yaw_transform(96.0, 2.0, 0.0, 0.3)
@@ -139,3 +147,10 @@ def test_relocalizer_starts_the_fine_stage_at_places_and_at_the_odometry_predict
     for r in results:
         assert set(r.timings) == {"starts", "fine_starts"}, r.timings
         assert sum(r.timings.values()) <= r.registration_seconds + 1e-6
+    assert "source" not in registrator.roles
+    # A backend whose fine points come only with its descriptors (cvsd) is described once.
+    CountingRegistrator.fine_source_is_cheap = property(lambda self: False)
+    T_odom_base = yaw_transform(3.0, 0.4, 1.8, 0.1)
+    loc = relocalizer.localize(QueryJob(crop_query(town_b, T_map_odom @ T_odom_base), T_odom_base=T_odom_base))
+    assert loc.accepted and pose_errors(loc.T_map_base, T_map_odom @ T_odom_base)[0] < 0.3
+    assert registrator.roles.count("source") == 1

@@ -184,6 +184,9 @@ def test_best_matches_are_the_full_matrix_rule_in_blocks(monkeypatch, block):
     # Fewer than 3 mutual pairs: every row's best (two source rows, both preferring column 0).
     i, j, _ = best_matches(torch.tensor([[1.0, 0.0], [1.0, 0.1]]), torch.tensor([[1.0, 0.05], [0.0, 1.0]]), True)
     assert i.tolist() == [0, 1] and j.tolist() == [0, 0]
+    # No rows on one side: no pairs (register() then reports too few correspondences).
+    i, j, sim = best_matches(torch.zeros(0, 33), b, True)
+    assert len(i) == len(j) == len(sim) == 0
     # Gradients reach the features through the pairs' similarities (Stage 2 trains through them).
     a.requires_grad_(True)
     _, _, sim = best_matches(a, b, mutual=True)

@@ -89,7 +89,7 @@ def test_key_changes_with_points_settings_recipe_and_not_otherwise(map_points, r
     other_settings = MapSettings(0.3, 30.0, 12.0, 200)
     assert cache_key(map_fingerprint(map_points, other_settings), registrator).digest != base.digest
     for override in ({"fpfh.feature_radius": 2.0}, {"matching.num_superpoints": 300},
-                     {"fpfh.implementation": "open3d"}):
+                     {"fpfh.implementation": "open3d"}, {"min_points": 50}):
         other = Registrator(**{**FAST, **override})
         assert cache_key(fingerprint, other).digest != base.digest, override
     # Stages after describe read the descriptors, they do not change them: the same entry.

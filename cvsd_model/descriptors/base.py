@@ -46,8 +46,9 @@ class DescriptorBackend:
     """Base class of descriptor backends; subclasses register themselves by `name`."""
 
     name: ClassVar[str] = ""
-    #: The recipe keys describe() reads: exact flattened keys, or section prefixes ending in
-    #: "." ("fpfh."). A map cache keys prepared maps on these only, so tuning the stages after
+    #: The recipe keys describing reads: exact flattened keys, or section prefixes ending in
+    #: "." ("fpfh."), including Registrator.describe's own (min_points decides which submaps
+    #: a prepared map keeps). A map cache keys prepared maps on these only, so tuning the stages after
     #: describe (matching, RANSAC, LGR, fine) does not describe a map again. None: every key.
     describe_keys: ClassVar[tuple[str, ...] | None] = None
 

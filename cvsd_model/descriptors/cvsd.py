@@ -63,7 +63,7 @@ def _farthest_point_sampling(points: torch.Tensor, num_samples: int) -> torch.Te
 @register_backend("cvsd")
 class CvsdBackend(DescriptorBackend):
     # The checkpoint enters a map cache key by its contents (cvsd_ros.map_cache), not its path.
-    describe_keys = ("backend", "device", "cvsd.", "matching.num_superpoints")
+    describe_keys = ("backend", "device", "min_points", "cvsd.", "matching.num_superpoints")
 
     def __init__(self, config):
         cvsd = config.cvsd

@@ -59,7 +59,7 @@ def open3d_voxels_and_fps(xyz: np.ndarray, voxel_size: float, num_samples: int) 
 
 @register_backend("fpfh")
 class FpfhBackend(DescriptorBackend):
-    describe_keys = ("backend", "fpfh.", "matching.num_superpoints")
+    describe_keys = ("backend", "min_points", "fpfh.", "matching.num_superpoints")
 
     def __init__(self, config):
         self.cfg = config.fpfh
