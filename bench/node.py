@@ -889,38 +889,20 @@ def large_map_main(args) -> int:
         return 0
     if args.tile_probe:
         probe = tile_probe(args)
-        probe["command"] = ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
+        probe["command"] = _command()
         probe["code"] = subprocess.run(["git", "-C", str(REPO), "describe", "--always", "--dirty"],
                                        capture_output=True, text=True).stdout.strip()
-        if args.large_json.is_file() and not args.no_write:
-            report = json.loads(args.large_json.read_text())
-            report["tile_probe"] = probe
-            args.large_json.write_text(json.dumps(report, indent=1) + "\n")
-            write_markdown_section(args.out, "large-maps", "Large maps", large_map_markdown(report))
-            print(f"added to {args.large_json} and the Large maps section of {args.out}")
+        _add_to_large_report(args, "tile_probe", probe)
         return 0
     if args.screen_scaling:
         scaling = screening_scaling(args)
-        scaling["command"] = ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
+        scaling["command"] = _command()
         scaling["load_average"] = os.getloadavg()[0]
         print(json.dumps(scaling, indent=1))
-        if args.large_json.is_file() and not args.no_write:
-            report = json.loads(args.large_json.read_text())
-            report["scaling"] = scaling
-            args.large_json.write_text(json.dumps(report, indent=1) + "\n")
-            write_markdown_section(args.out, "large-maps", "Large maps", large_map_markdown(report))
-            print(f"added to {args.large_json} and the Large maps section of {args.out}")
+        _add_to_large_report(args, "scaling", scaling)
         return 0
-    load_before = os.getloadavg()[0]
-    report = large_map_run(args)
-    report["load_average"] = [load_before, os.getloadavg()[0]]
-    report["date"] = datetime.date.today().isoformat()
-    report["machine"] = f"{platform.machine()}, {os.cpu_count()} CPU threads, no GPU used"
-    report["cpu_flags"] = cpu_flags()
+    report = _recorded(large_map_run, args)
     report["tracks"], report["track_steps"] = args.tracks, args.track_steps
-    report["command"] = ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
-    report["commit"] = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                      text=True).stdout.strip()
     print(json.dumps({k: v for k, v in report.items() if k not in ("global", "tracking")}, indent=1))
     if args.prepare_only:
         return 0
@@ -932,6 +914,35 @@ def large_map_main(args) -> int:
         write_markdown_section(args.out, "large-maps", "Large maps", text)
         print(f"\nwrote the Large maps section of {args.out} and {args.large_json}")
     return 0
+
+
+def _command() -> str:
+    return ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
+
+
+def _recorded(run, args) -> dict:
+    """run(args)'s report with what it ran on: load before / after, date, machine, CPU flags,
+    the command and the commit."""
+    load_before = os.getloadavg()[0]
+    report = run(args)
+    report["load_average"] = [load_before, os.getloadavg()[0]]
+    report["date"] = datetime.date.today().isoformat()
+    report["machine"] = f"{platform.machine()}, {os.cpu_count()} CPU threads, no GPU used"
+    report["cpu_flags"] = cpu_flags()
+    report["command"] = _command()
+    report["commit"] = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                      text=True).stdout.strip()
+    return report
+
+
+def _add_to_large_report(args, key: str, value: dict) -> None:
+    """Store `value` under `key` in the saved --large-map report and re-render its section."""
+    if args.large_json.is_file() and not args.no_write:
+        report = json.loads(args.large_json.read_text())
+        report[key] = value
+        args.large_json.write_text(json.dumps(report, indent=1) + "\n")
+        write_markdown_section(args.out, "large-maps", "Large maps", large_map_markdown(report))
+        print(f"added to {args.large_json} and the Large maps section of {args.out}")
 
 
 def place_search_run(args) -> dict:
@@ -962,7 +973,7 @@ def place_search_run(args) -> dict:
     report: dict = {"settings": LARGE_MAP_SETTINGS, "recipe_file": "config/relocalization.yaml", "keep": args.keep, "exhaustive": args.exhaustive,
                     "min_confidence": args.min_confidence, "query_kind": args.query_kind, "threads": args.threads,
                     "size_m": args.size_m, "town_seed": args.town_seed, "map_points": int(len(map_points)),
-                    "place_search": "bev " + repr(BevSettings())}
+                    "place_search": "bev " + repr(BevSettings()), "bev_candidates": BevSettings().candidates}
     print(f"map: {len(map_points)} points; preparing (cache {args.cache_dir / 'maps'}) ...", flush=True)
     t0 = time.perf_counter()
     prepared = reloc.load_map(map_points, "large-map")
@@ -978,7 +989,8 @@ def place_search_run(args) -> dict:
         rte, rre = _errors(loc.T_map_base, T_true)
         row = {"query": k, "seconds": loc.registration_seconds, "rte_m": rte, "rre_deg": rre,
                "success": bool(rte <= 1.0 and rre <= 2.0), "accepted": loc.accepted, "confidence": loc.confidence,
-               "searched": loc.submaps_searched, "search": loc.search.reason, "timings": loc.timings}
+               "searched": loc.submaps_searched, "search": loc.search.reason, "timings": loc.timings,
+               "place_rank": _place_rank(reloc, points, T_true)}
         if k < args.exhaustive:
             row.update(_every_submap(reloc, points, T_true))
         rows.append(row)
@@ -994,6 +1006,8 @@ def place_search_run(args) -> dict:
             tracks.append({"track": j, "step": k, "search": loc.search.reason, "seconds": loc.registration_seconds,
                            "searched": loc.submaps_searched, "success": bool(rte <= 1.0 and rre <= 2.0),
                            "accepted": loc.accepted, "verdict": loc.verdict, "timings": loc.timings})
+            if loc.search.reason == "global":
+                tracks[-1]["place_rank"] = _place_rank(reloc, track_points[i], data["track_true"][i])
             if args.exhaustive_missed and loc.search.reason == "global" and not (loc.accepted and tracks[-1]["success"]):
                 tracks[-1].update(_every_submap(reloc, track_points[i], data["track_true"][i]))
     if args.exhaustive_missed:
@@ -1002,6 +1016,16 @@ def place_search_run(args) -> dict:
                 row.update(_every_submap(reloc, points, T_true))
     report["tracking"] = tracks
     return report
+
+
+def _place_rank(reloc, points, T_true, within_m: float = 4.0) -> int:
+    """Rank (1 = first) of the true position among the BEV search's places for this query
+    (within `within_m`, two cells), 0 if it returned none there. Untimed: run after localize."""
+    import math
+
+    places = reloc._bev.locate(points)
+    return next((k + 1 for k, p in enumerate(places)
+                 if math.hypot(p.x - T_true[0, 3], p.y - T_true[1, 3]) < within_m), 0)
 
 
 def _every_submap(reloc, points, T_true) -> dict:
@@ -1065,6 +1089,12 @@ def place_search_markdown(r: dict) -> str:
         f"{max([x['seconds'] for x in t] or [float('nan')]):.2f} s |",
         f"| accepted poses outside 1 m / 2 deg (all queries) | {wrong} |",
     ]
+    ranks = [x["place_rank"] for x in g + starts if "place_rank" in x]
+    if ranks:
+        count = {rank: ranks.count(rank) for rank in sorted(set(ranks))}
+        text = ", ".join(f"{'not returned' if rank == 0 else f'#{rank}'}: {n}" for rank, n in count.items())
+        lines.append(f"| the true place's rank among the BEV search's {r.get('bev_candidates', '?')} places "
+                     f"(global searches) | {text} |")
     # Where the time goes (Localization.timings), median seconds per step over the queries that ran it.
     for label, rows in (("global", g), ("tracking", t)):
         steps = {}
@@ -1078,15 +1108,7 @@ def place_search_markdown(r: dict) -> str:
 
 
 def place_search_main(args) -> int:
-    load_before = os.getloadavg()[0]
-    report = place_search_run(args)
-    report["load_average"] = [load_before, os.getloadavg()[0]]
-    report["date"] = datetime.date.today().isoformat()
-    report["machine"] = f"{platform.machine()}, {os.cpu_count()} CPU threads, no GPU used"
-    report["cpu_flags"] = cpu_flags()
-    report["command"] = ".venv/bin/python bench/node.py " + " ".join(sys.argv[1:])
-    report["commit"] = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                      text=True).stdout.strip()
+    report = _recorded(place_search_run, args)
     text = place_search_markdown(report)
     print(text)
     if not args.no_write:

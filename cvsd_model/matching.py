@@ -50,8 +50,8 @@ def nearest_neighbours(similarity: torch.Tensor) -> tuple[torch.Tensor, torch.Te
 
 #: Similarity entries computed at once (16 MB of float32). A whole (M, N) matrix against a dense
 #: target (2048 x 40k, 330 MB) is fresh memory on every call, and its page faults cost more than
-#: the product itself; blocks this size are reused by the allocator. Measured on 2 cores,
-#: 2048 x 33 against 12.5k / 40k / 100k rows: 0.20 / 0.53 / 1.32 s whole, 0.09 / 0.25 / 0.75 s in blocks.
+#: the product itself; blocks this size are reused by the allocator (the match stage of
+#: `bench/registration.py --profile`, 16-beam KITTI pair: 0.190 s whole, 0.100 s in blocks).
 SIMILARITY_BLOCK = 4 * 2**20
 
 

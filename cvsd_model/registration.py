@@ -248,17 +248,10 @@ class Registrator:
         return ransac_3pt(src_xyz, tgt_xyz, num_hypotheses=cfg.ransac.num_hypotheses, seed=cfg.seed,
                           chunk_size=cfg.ransac.chunk_size, **common)
 
-    @property
-    def fine_source_is_cheap(self) -> bool:
-        """Whether `fine_source` is cheaper than describing (the backend makes its fine points
-        without describing: fpfh); else describe once and take the fine points from that."""
-        from cvsd_model.descriptors.base import DescriptorBackend
-
-        return type(self.backend).fine_points is not DescriptorBackend.fine_points
-
-    def fine_source(self, points) -> torch.Tensor:
+    def fine_source(self, points) -> torch.Tensor | None:
         """(P, 3) the points of a cloud that `fine` aligns, without describing it (for a start
-        pose from elsewhere: odometry, a place search): the backend's `fine_points`."""
+        pose from elsewhere: odometry, a place search): the backend's `fine_points`; None where
+        only describing makes them (then pass the Descriptors to `fine`)."""
         pts = prepare_points(points, self.config.min_points, self.device)
         with torch.inference_mode():
             return self.backend.fine_points(pts)

@@ -21,9 +21,10 @@ Only positions matter here: the registration that follows is rotation invariant 
 pose itself; the heading search only makes the position score sharp.
 
 Cost: headings x 2 FFTs of the map image, padded to a size of factors 2, 3 and 5 (`fft_size`):
-the 1 km bench town at 2 m cells is 665 x 602 cells, FFT 675 x 625. Measured (bench/node.py
-town, 20 queries): the same places as the unpadded FFT; a two-level search (the whole map at 4 m
-cells, or at every second heading, then 2 m around the 10 best peaks) was 2-3x faster but lost
+the 1 km bench town at 2 m cells is 665 x 602 cells, FFT 675 x 625 (0.7 s a query on 2 cores,
+docs/benchmarks.md). An experiment not kept in the repo (2026-12-16, the bench's 1 km town, 20
+queries): a two-level search (the whole map at 4 m cells, or at every second heading, then 2 m
+around the 10 best peaks) was 2-3x faster but lost
 the right place for 2 (every second heading) and 15-16 (4 m cells, pooled or rasterised) of the
 20 queries, so one level it is.
 """
@@ -44,11 +45,10 @@ class BevSettings:
     min_span: float = 1.0           # [m] z extent of the points in a cell that makes it structure
     radius: float = 40.0            # [m] query points used, around the sensor
     yaw_step_deg: float = 6.0       # heading step of the kernels
-    # Peaks returned, best first. Where a town's structure is distinctive the right place is the
-    # first (17 of the 20 global queries of the bench's 1 km town, the others 2nd); on plainer
-    # streets it ranked 2nd-14th (8 of the 20 track queries: 2nd, 4th, 4th, 6th, 6th, 7th, 8th,
-    # 14th). The relocalizer stops at the first confident one, so the places after the first
-    # cost a fine stage each (~0.2 s) only where the first is not right.
+    # Peaks returned, best first. The right place's rank over the 24 global searches of
+    # `bench/node.py --place-search --size-m 1000 ...` (docs/benchmarks.md): 1st 19, 2nd 3, 5th 1,
+    # 14th 1 (a plain street). The relocalizer stops at the first confident one, so the places
+    # after the first cost a fine stage each (~0.2-0.5 s) only where the first is not right.
     candidates: int = 16
     peak_separation: float = 30.0   # [m] between two returned peaks
     yaw_chunk: int = 15             # headings per FFT batch (bounds memory)

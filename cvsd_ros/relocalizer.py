@@ -698,7 +698,7 @@ class Relocalizer:
                 self._stats.state = "waiting_for_query"
         return prepared
 
-    def _search_submaps(self, current: SubmapMap, region: SearchRegion, query) -> tuple[list[Submap], int]:
+    def _search_submaps(self, current: SubmapMap, region: SearchRegion, query) -> list[Submap]:
         """The submaps to register: those in the region; with a prediction (tracking) the one
         whose centre is nearest to it; else screened down to screen_keep by descriptor agreement."""
         in_region = current.select(region)
@@ -706,7 +706,7 @@ class Relocalizer:
             x, y = region.centre_xy
             # A tile whose centre is nearest the prediction holds the scan's footprint (the overlap
             # is about a scan's diameter); registering more tiles only costs time.
-            return sorted(in_region, key=lambda s: math.hypot(s.origin[0] - x, s.origin[1] - y))[:1], len(in_region)
+            return sorted(in_region, key=lambda s: math.hypot(s.origin[0] - x, s.origin[1] - y))[:1]
         if self.screen_keep and len(in_region) > self.screen_keep:
             from cvsd_ros.map_search import ScreeningIndex, rank_submaps
 
@@ -715,8 +715,8 @@ class Relocalizer:
                 self._screen_index = (current.fingerprint,
                                       ScreeningIndex(current.submaps, device=query.features.device))
             ranked = rank_submaps(query, in_region, keep=self.screen_keep, index=self._screen_index[1])
-            return [submap for submap, _ in ranked], len(in_region)
-        return in_region, len(in_region)
+            return [submap for submap, _ in ranked]
+        return in_region
 
     def _start_poses(self, current: SubmapMap, region: SearchRegion, job: QueryJob,
                      bev) -> list[tuple[Submap, np.ndarray, str]]:
@@ -821,9 +821,8 @@ class Relocalizer:
             lap("starts")
             settled, query = False, None
             if starts:
-                if self.registrator.fine_source_is_cheap:
-                    source = self.registrator.fine_source(job.points)
-                else:  # (cvsd) the fine points come with the descriptors: describe once
+                source = self.registrator.fine_source(job.points)
+                if source is None:  # (cvsd) the fine points come with the descriptors: describe once
                     query = self.registrator.describe(job.points, role="source")
                     source = query.extras.get("dense_points", query.points)
                 if source.shape[0] == 0:  # nothing left to align (e.g. all beyond fpfh.max_range)
@@ -837,29 +836,24 @@ class Relocalizer:
                         settled = True
                         break
                 lap("fine_starts")
-            if settled:
-                submaps, screened = [], len(current.select(region))
-            else:
+            screened = len(current.select(region))
+            submaps: list[Submap] = []
+            if not settled:
                 if query is None:
                     query = self.registrator.describe(job.points, role="source")
                 lap("describe")
+                # No start settled it: register the places' submaps, best first (a registration
+                # can find the pose in a place's submap where ICP from the BEV pose could not),
+                # then the descriptor screen's up to screen_keep. A place the BEV search did not
+                # return is not searched here; the next scan searches again.
                 keep = max(self.screen_keep, 1)
-                places: dict[int, Submap] = {}
-                # No start settled it: register the places' submaps (a registration can find the
-                # pose in a place's submap where ICP from the BEV pose could not); a place the BEV
-                # search did not return is not searched here, the next scan searches again.
-                if region.reason != "tracking":
-                    for submap in (c[2] for c in candidates):  # the BEV places' submaps, best first
-                        places.setdefault(submap.index, submap)
+                places = [] if region.reason == "tracking" else list({c[2].index: c[2] for c in candidates}.values())
                 if len(places) >= keep:
-                    submaps, screened = list(places.values())[:keep], len(current.select(region))
+                    submaps = places[:keep]
                 else:
-                    # Then the descriptor screen's (it compares the query with every submap).
-                    submaps, screened = self._search_submaps(current, region, query)
-                    for submap in submaps:
-                        places.setdefault(submap.index, submap)
-                    submaps = list(places.values())[:keep] if bev is not None and region.reason != "tracking" \
-                        else submaps
+                    screen = self._search_submaps(current, region, query)
+                    taken = {p.index for p in places}
+                    submaps = (places + [s for s in screen if s.index not in taken])[:keep] if places else screen
                 lap("screen")
             for submap in submaps:
                 if self._closed:

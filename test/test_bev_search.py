@@ -149,7 +149,7 @@ def test_relocalizer_starts_the_fine_stage_at_places_and_at_the_odometry_predict
         assert sum(r.timings.values()) <= r.registration_seconds + 1e-6
     assert "source" not in registrator.roles
     # A backend whose fine points come only with its descriptors (cvsd) is described once.
-    CountingRegistrator.fine_source_is_cheap = property(lambda self: False)
+    CountingRegistrator.fine_source = lambda self, points: None
     T_odom_base = yaw_transform(3.0, 0.4, 1.8, 0.1)
     loc = relocalizer.localize(QueryJob(crop_query(town_b, T_map_odom @ T_odom_base), T_odom_base=T_odom_base))
     assert loc.accepted and pose_errors(loc.T_map_base, T_map_odom @ T_odom_base)[0] < 0.3

@@ -61,12 +61,11 @@ class DescriptorBackend:
         superpoints every dense point is one: `points` / `features` are the dense rows."""
         raise NotImplementedError
 
-    def fine_points(self, points: torch.Tensor) -> torch.Tensor:
-        """(P, 3) the points of one cloud that the fine stage aligns: the dense points its
-        descriptors keep (describe's extras["dense_points"], else the superpoints). A backend
-        that can produce them without describing overrides this (fpfh: the voxel means)."""
-        described = self.describe(points)
-        return described.extras.get("dense_points", described.points)
+    def fine_points(self, points: torch.Tensor) -> torch.Tensor | None:
+        """(P, 3) the points of one cloud that the fine stage aligns (describe's
+        extras["dense_points"]), made without describing it; None where the backend has no
+        cheaper way (cvsd: they come out of the network), and the caller describes instead."""
+        return None
 
     def correspondence_weights(
         self, source: Descriptors, target: Descriptors, src_idx: torch.Tensor, tgt_idx: torch.Tensor
