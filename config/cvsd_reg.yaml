@@ -74,6 +74,44 @@ confidence:
   inlier_midpoint: 30.0
   inlier_scale: 5.0
 
+verify:
+  # Not in the paper. enabled (needs fine.enabled): the confidence is cvsd_model/verify.py's
+  # P(pose right) from evidence that does not depend on how alike the two sensors are, instead
+  # of the inlier x fitness factors above. config/relocalization.yaml turns it on and holds the
+  # calibrated weights; the values here are the evidence's own settings (module docstring).
+  enabled: false
+  max_points: 4000            # query points sampled for agreement and the ICP information
+  max_rays: 60000             # query returns sampled for the visibility test
+  max_map_points: 20000       # map points within the query's range sampled for it ...
+  max_range: 80.0             # [m] ... and within this of the sensor (XY)
+  inlier_distance: 0.5        # [m] a query point agrees with the map (= fine.inlier_distance)
+  observed_radius: 2.0        # [m] ... lies in space the map observed (beyond ICP's 1 m reach)
+  structure_cell: 0.5         # [m] XY cell of the query ...
+  structure_span: 0.3         # [m] ... whose z extent over this makes its points structure
+  ray_tolerance_deg: 0.5      # a map point is on a query ray within this angle ...
+  ray_tolerance_m: 0.15       # [m] ... and this lateral distance
+  min_incidence: 0.3          # |cos| between ray and map normal: grazing surfaces are no evidence
+  max_surface_variation: 0.03 # only surfaces (lambda_min / sum lambda): not foliage or clutter
+  free_margin: 0.5            # [m] a map point this far in front of the ray's return was seen through
+  free_margin_fraction: 0.05  # ... or this share of the range, if larger
+  cell_deg: 10.0              # direction cells (azimuth x elevation) of contradicted_cell_share
+  cell_min_points: 3          # evidence a cell needs to count
+  distinct_translation: 2.0   # [m] two poses this far apart (or rotated) are distinct: ambiguity
+  distinct_rotation_deg: 5.0
+  # The confidence is multiplied by 1 - exp(-constraint / this), constraint = the ICP information
+  # along the pose's weakest direction [sampled inliers]: a solid-state scan facing one flat wall,
+  # slid 3-10 m along it, keeps agreement 1.0 and no contradiction, constraint 0.4-0.5 (factor
+  # 0.2); right poses in the calibration split have constraint >= 9 (factor >= 0.99).
+  degenerate_constraint: 2.0
+  num_threads: 2
+  weights:                    # logistic model over cvsd_model.verify.FEATURES (calibrated values:
+    bias: 0.0                 # config/relocalization.yaml)
+    agreement: 0.0
+    structure_agreement: 0.0
+    contradiction: 0.0
+    contradicted_cell_share: 0.0
+    log_constraint: 0.0
+
 fpfh:
   voxel_size: 0.3         # [m] downsampling before normals / FPFH
   normal_radius: 1.0      # [m]

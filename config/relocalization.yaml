@@ -71,3 +71,17 @@ confidence:
   # sigmoid(n_inliers): 0.5 at 0, 0.95 at 3, 0.99 at 5. confidence = this x the fitness factor.
   inlier_midpoint: 0.0
   inlier_scale: 1.0
+
+verify:
+  # Pose verification (cvsd_model/verify.py): the confidence is P(pose right) from agreement in
+  # the space the map observed, visibility contradictions and the ICP information's weakest
+  # direction, whatever the two sensors; the relocalizer compares the best distinct poses
+  # (ambiguity). Weights: placeholder until calibrated.
+  enabled: true
+  weights:
+    bias: -8.2733
+    agreement: 1.6985
+    structure_agreement: 5.7437
+    contradiction: -5.1737
+    contradicted_cell_share: -2.2561
+    log_constraint: 1.094

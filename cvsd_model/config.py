@@ -97,6 +97,44 @@ class ConfidenceConfig:
 
 
 @dataclass(frozen=True)
+class VerifyWeights:
+    """Logistic weights of cvsd_model.verify.confidence, one per entry of verify.FEATURES."""
+
+    bias: float
+    agreement: float
+    structure_agreement: float
+    contradiction: float
+    contradicted_cell_share: float
+    log_constraint: float
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    enabled: bool
+    max_points: int
+    max_rays: int
+    max_map_points: int
+    max_range: float
+    inlier_distance: float
+    observed_radius: float
+    structure_cell: float
+    structure_span: float
+    ray_tolerance_deg: float
+    ray_tolerance_m: float
+    min_incidence: float
+    max_surface_variation: float
+    free_margin: float
+    free_margin_fraction: float
+    cell_deg: float
+    cell_min_points: int
+    distinct_translation: float
+    distinct_rotation_deg: float
+    degenerate_constraint: float
+    num_threads: int
+    weights: VerifyWeights
+
+
+@dataclass(frozen=True)
 class FpfhConfig:
     voxel_size: float
     normal_radius: float
@@ -129,6 +167,7 @@ class RegistrationConfig:
     verification: VerificationConfig
     fine: FineConfig
     confidence: ConfidenceConfig
+    verify: VerifyConfig
     fpfh: FpfhConfig
     cvsd: CvsdConfig
 
@@ -170,6 +209,23 @@ class RegistrationConfig:
             (self.verification.distinct_rotation_deg >= 0, "verification.distinct_rotation_deg must be >= 0"),
             (self.verification.overlap_cell > 0, "verification.overlap_cell must be > 0"),
             (self.confidence.inlier_scale > 0, "confidence.inlier_scale must be > 0"),
+            (not self.verify.enabled or self.fine.enabled,
+             "verify.enabled needs fine.enabled (pose verification reads the fine stage's map)"),
+            (self.verify.max_points >= 10 and self.verify.max_rays >= 10 and self.verify.max_map_points >= 10,
+             "verify.max_points, max_rays and max_map_points must be >= 10"),
+            (0 < self.verify.inlier_distance < self.verify.observed_radius,
+             "verify needs 0 < inlier_distance < observed_radius"),
+            (self.verify.max_range > 0, "verify.max_range must be > 0"),
+            (self.verify.structure_cell > 0 and self.verify.structure_span > 0, "verify.structure_cell and structure_span must be > 0"),
+            (self.verify.ray_tolerance_deg > 0 and self.verify.ray_tolerance_m > 0, "verify ray tolerances must be > 0"),
+            (0 <= self.verify.min_incidence < 1, "verify.min_incidence must be in [0, 1)"),
+            (0 < self.verify.max_surface_variation <= 1 / 3, "verify.max_surface_variation must be in (0, 1/3]"),
+            (self.verify.free_margin > 0 and self.verify.free_margin_fraction >= 0, "verify.free_margin must be > 0 (fraction >= 0)"),
+            (0 < self.verify.cell_deg <= 90 and self.verify.cell_min_points >= 1, "verify.cell_deg in (0, 90], cell_min_points >= 1"),
+            (self.verify.distinct_translation > 0 and self.verify.distinct_rotation_deg > 0,
+             "verify.distinct_translation and distinct_rotation_deg must be > 0"),
+            (self.verify.num_threads >= 1, "verify.num_threads must be >= 1"),
+            (self.verify.degenerate_constraint >= 0, "verify.degenerate_constraint must be >= 0 (0: no factor)"),
             (self.fpfh.voxel_size > 0, "fpfh.voxel_size must be > 0"),
             (self.fpfh.normal_radius > 0 and self.fpfh.feature_radius > 0, "fpfh radii must be > 0"),
             (self.fpfh.max_range >= 0, "fpfh.max_range must be >= 0 (0 disables)"),

@@ -23,6 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 
 
+#: Below this share of source points within inlier_distance of the target at the start pose,
+#: fine_align keeps the start without running ICP.
+MIN_START_FITNESS = 0.02
+
+
 @dataclass
 class FineResult:
     transform: np.ndarray    # (4, 4) T_target_source after the stage (the start if not accepted)
@@ -38,19 +43,68 @@ class FineResult:
 
 class FineTarget:
     """The target prepared once for the fine stage: small_gicp cloud, normals / covariances and
-    KD-tree of (M, 3) points. Build it for a map once and pass it to every `fine_align`."""
+    KD-tree of (M, 3) points. Build it for a map once and pass it to every `fine_align`.
+
+    The points are stored sorted by XY cell of `CELL` metres (`near` finds the points around a
+    position without a radius search); `points`, `normals` and the KD-tree's indices refer to
+    that order."""
+
+    CELL = 16.0  # [m] XY cells of `near`
 
     def __init__(self, points: np.ndarray, cfg):
         import small_gicp
 
         self.cfg = cfg
-        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64)[:, :3])
+        pts = np.asarray(points, dtype=np.float64)[:, :3]
+        cells = np.floor(pts[:, :2] / self.CELL).astype(np.int64)
+        self._cell_lo = cells.min(axis=0) if len(cells) else np.zeros(2, dtype=np.int64)
+        cells -= self._cell_lo
+        self._cells_x = int(cells[:, 0].max()) + 1 if len(cells) else 1
+        keys = cells[:, 1] * self._cells_x + cells[:, 0]
+        order = np.argsort(keys, kind="stable")
+        self._keys = keys[order]
+        pts = np.ascontiguousarray(pts[order])
         self.points = pts  # (M, 3): the rows the KD-tree's indices refer to
         self.cloud = small_gicp.PointCloud(pts)
         self.tree = small_gicp.KdTree(self.cloud, num_threads=cfg.num_threads)
         small_gicp.estimate_normals_covariances(self.cloud, self.tree, num_neighbors=cfg.num_neighbors,
                                                 num_threads=cfg.num_threads)
+        self.normals = np.ascontiguousarray(np.asarray(self.cloud.normals())[:, :3])  # (M, 3) unit
         self.size = int(pts.shape[0])
+        self._surface_variation: np.ndarray | None = None
+
+    @property
+    def surface_variation(self) -> np.ndarray:
+        """(M,) lambda_min / (lambda_1 + lambda_2 + lambda_3) of each point's num_neighbors
+        neighbourhood: ~0 on a surface (wall, ground, car body), up to 1/3 in foliage and clutter.
+        Computed on first use (pose verification), then kept."""
+        if self._surface_variation is None:
+            out = np.empty(self.size)
+            for start in range(0, self.size, 200_000):  # bounded memory: 200k x k x 3 x 3 at a time
+                stop = min(start + 200_000, self.size)
+                index, _ = self.tree.batch_knn_search(self.points[start:stop], self.cfg.num_neighbors,
+                                                      num_threads=self.cfg.num_threads)
+                neighbours = self.points[np.asarray(index, dtype=np.int64)]
+                centred = neighbours - neighbours.mean(axis=1, keepdims=True)
+                values = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", centred, centred))
+                out[start:stop] = values[:, 0] / np.maximum(values.sum(axis=1), 1e-12)
+            self._surface_variation = out
+        return self._surface_variation
+
+    def near(self, x: float, y: float, radius: float) -> np.ndarray:
+        """Indices of the points within `radius` (XY) of (x, y)."""
+        lo = np.floor((np.array([x, y]) - radius) / self.CELL).astype(np.int64) - self._cell_lo
+        hi = np.floor((np.array([x, y]) + radius) / self.CELL).astype(np.int64) - self._cell_lo
+        lo = np.maximum(lo, 0)
+        hi[0] = min(hi[0], self._cells_x - 1)
+        if hi[0] < lo[0] or hi[1] < lo[1] or self.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        rows = np.arange(lo[1], hi[1] + 1) * self._cells_x
+        begin = np.searchsorted(self._keys, rows + lo[0], side="left")
+        end = np.searchsorted(self._keys, rows + hi[0], side="right")
+        index = np.concatenate([np.arange(b, e) for b, e in zip(begin, end)]) if len(rows) else np.zeros(0, int)
+        d2 = (self.points[index, 0] - x) ** 2 + (self.points[index, 1] - y) ** 2
+        return index[d2 <= radius ** 2]
 
 
 def fitness(source: np.ndarray, target: FineTarget, T: np.ndarray, inlier_distance: float,
@@ -76,6 +130,11 @@ def fine_align(source_points: np.ndarray, target: FineTarget, T0: np.ndarray, cf
     src = np.ascontiguousarray(np.asarray(source_points, dtype=np.float64)[:, :3])
     T0 = np.asarray(T0, dtype=np.float64)
     start_fit, start_rmse = fitness(src, target, T0, cfg.inlier_distance, cfg.num_threads)
+    if start_fit < MIN_START_FITNESS:
+        # Nothing to pull the cloud in by: ICP cannot converge from here, and its nearest-
+        # neighbour searches for points far from every target point are the slowest there are
+        # (3 s instead of 0.1 s for a 20k-point query measured on a wrong coarse pose).
+        return FineResult(T0, start_fit, start_rmse, start_fit, False, 0)
     source = small_gicp.PointCloud(src)
     if cfg.method == "GICP":
         source_tree = small_gicp.KdTree(source, num_threads=cfg.num_threads)

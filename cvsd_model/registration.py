@@ -31,6 +31,7 @@ from cvsd_model.coarse import consistency_graph
 from cvsd_model.estimation import local_geometric_refinement, overlap_fraction, ransac_3pt
 from cvsd_model.fine import FineTarget, fine_align, fitness_confidence
 from cvsd_model.matching import Correspondences, expand_to_patches, match_descriptors
+from cvsd_model import verify as pose_verification
 
 
 @dataclass
@@ -54,6 +55,8 @@ class RegistrationResult:
     #: (6, 6) Hessian of the fine stage's ICP cost at `transform` (cvsd_model.fine.FineResult);
     #: None without a fine stage or when it kept LGR's pose. The inlier_* points above are LGR's.
     fine_hessian: np.ndarray | None = None
+    #: With verify.enabled: the pose's verification (cvsd_model.verify); `confidence` is its P(right).
+    verification: "pose_verification.Verification | None" = None
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -64,6 +67,9 @@ class RegistrationResult:
             "timings": self.timings,
             "diagnostics": self.diagnostics,
             "fine": self.fine,
+            **({"verification": {"confidence": self.verification.confidence,
+                                 "reasons": list(self.verification.reasons),
+                                 **self.verification.evidence.as_dict()}} if self.verification else {}),
         }
 
 
@@ -143,8 +149,12 @@ class Registrator:
             return {"superpoints": not dense_target, "dense_features": dense_target or cfg.lgr.patch_size > 0}
         return {}
 
-    def register(self, source, target) -> RegistrationResult:
-        """T_target_source aligning `source` to `target` (clouds or Descriptors), no initial guess."""
+    def register(self, source, target, *, rays: "pose_verification.QueryRays | None" = None,
+                 verify_pose: bool = True) -> RegistrationResult:
+        """T_target_source aligning `source` to `target` (clouds or Descriptors), no initial guess.
+        `rays`: the raw source's `query_rays` for pose verification when `source` is Descriptors;
+        verify_pose=False skips the recipe's verification (a caller that verifies against more than
+        `target`, e.g. the relocalizer against the whole map)."""
         cfg = self.config
         timings: dict[str, float] = {}
         start = time.perf_counter()
@@ -165,7 +175,7 @@ class Registrator:
             t0 = time.perf_counter()
             initial = self.coarse(src_xyz, tgt_xyz, scores)
             timings["ransac" if cfg.coarse.estimator == "ransac" else "coarse"] = time.perf_counter() - t0
-            verify = cfg.verification
+            starts = cfg.verification
 
             t0 = time.perf_counter()
             dense = "dense_points" in src.extras and "dense_points" in tgt.extras
@@ -188,9 +198,9 @@ class Registrator:
             if len(refined) > 1:
                 t0 = time.perf_counter()
                 clouds = (src.extras["dense_points"], tgt.extras["dense_points"]) if dense else (src.points, tgt.points)
-                overlap = overlap_fraction(*clouds, torch.stack([T for T, _ in refined]), verify.overlap_cell)
+                overlap = overlap_fraction(*clouds, torch.stack([T for T, _ in refined]), starts.overlap_cell)
                 T, mask = refined[int(torch.argmax(overlap))]
-                timings["verify"] = time.perf_counter() - t0
+                timings["overlap"] = time.perf_counter() - t0
             else:
                 T, mask = refined[0]
 
@@ -198,7 +208,7 @@ class Registrator:
         transform = T.cpu().numpy().astype(np.float64)
         confidence = confidence_from_inliers(num_inliers, cfg.confidence.inlier_midpoint, cfg.confidence.inlier_scale)
         fine: dict[str, float] = {}
-        coarse_transform = fine_hessian = None
+        coarse_transform = fine_hessian = verified = None
         if cfg.fine.enabled:
             coarse_transform = transform
             t0 = time.perf_counter()
@@ -208,6 +218,14 @@ class Registrator:
             fine = {"fitness": outcome.fitness, "rmse": outcome.rmse, "start_fitness": outcome.start_fitness,
                     "accepted": float(outcome.accepted), "iterations": float(outcome.iterations)}
             timings["fine"] = time.perf_counter() - t0
+            if cfg.verify.enabled and verify_pose:
+                t0 = time.perf_counter()
+                # The raw source's returns are the most rays; a described source has only its points.
+                if rays is None and not isinstance(source, Descriptors):
+                    rays = self.query_rays(source)
+                verified = self.verify(src, tgt, transform, rays=rays)
+                confidence = verified.confidence
+                timings["verify"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - start
         return RegistrationResult(
             transform=transform,
@@ -221,6 +239,7 @@ class Registrator:
             fine=fine,
             coarse_transform=coarse_transform,
             fine_hessian=fine_hessian,
+            verification=verified,
         )
 
     def matching_target(self, tgt: Descriptors) -> Descriptors:
@@ -276,6 +295,41 @@ class Registrator:
         source = src.extras.get("dense_points", src.points) if isinstance(src, Descriptors) else src
         return fine_align(source.detach().cpu().double().numpy(), self.fine_target(tgt), transform,
                           self.config.fine)
+
+    def query_rays(self, points) -> "pose_verification.QueryRays":
+        """The returns of a raw query cloud as rays for `verify` (build once per query)."""
+        pts = prepare_points(points, 1, torch.device("cpu"))
+        return pose_verification.QueryRays(pts[:, :3].numpy(), self.config.verify.max_rays, self.config.seed)
+
+    def fine_map_target(self, points) -> FineTarget:
+        """A whole map as one fine-stage (and verification) target: its voxel means at
+        fpfh.voxel_size (the fine stage's point spacing of the product recipe), prepared once."""
+        pts = prepare_points(points, 1, torch.device("cpu"))
+        from cvsd_model.sampling import voxel_downsample
+
+        if self.config.fpfh.implementation == "open3d":
+            from cvsd_model.descriptors.fpfh import open3d_voxel_means
+
+            voxels = open3d_voxel_means(pts[:, :3].numpy(), self.config.fpfh.voxel_size)
+        else:
+            voxels = voxel_downsample(pts[:, :3].double(), self.config.fpfh.voxel_size)[0].numpy()
+        return FineTarget(voxels, self.config.fine)
+
+    def verify(self, src: Descriptors | torch.Tensor | np.ndarray, tgt: "Descriptors | FineTarget",
+               transform: np.ndarray, *,
+               rays: "pose_verification.QueryRays | None" = None, max_points: int | None = None,
+               max_map_points: int | None = None) -> "pose_verification.Verification":
+        """Verify T_target_source `transform` (cvsd_model.verify): the evidence from the source's
+        fine points (its dense points, or `fine_source` points) against the fine-stage target of
+        `tgt`, and the recipe's calibrated confidence. `rays`: `query_rays` of the raw source."""
+        cfg = self.config.verify
+        source = src.extras.get("dense_points", src.points) if isinstance(src, Descriptors) else src
+        source = source.detach().cpu().double().numpy() if isinstance(source, torch.Tensor) else np.asarray(source)
+        target = tgt if isinstance(tgt, FineTarget) else self.fine_target(tgt)
+        evidence = pose_verification.verify_pose(source, target, transform, cfg, rays=rays, max_points=max_points,
+                                                 max_map_points=max_map_points, seed=self.config.seed)
+        return pose_verification.Verification(pose_verification.confidence(evidence, cfg), evidence,
+                                         pose_verification.reasons(evidence, cfg))
 
     def match(self, src: Descriptors, tgt: Descriptors) -> Correspondences:
         """The top-K superpoint correspondences by s = ReLU(C) * w that RANSAC receives."""

@@ -42,6 +42,7 @@ import torch
 from cvsd_model import sampling
 
 from cvsd_model.registration import Registrator, RegistrationResult
+from cvsd_model.verify import distinct, exclusive_confidence, information_covariance
 from cvsd_ros.tracking import Hint, SearchPolicy, SearchRegion, SearchSettings, se3_inverse
 
 __all__ = [
@@ -64,6 +65,7 @@ __all__ = [
     "map_fingerprint",
     "pose_covariance",
     "CovarianceFloor",
+    "SearchBudget",
 ]
 
 MODES = ("continuous", "on_demand")
@@ -140,6 +142,10 @@ class SubmapMap:
     num_points: int             # after downsampling
     submaps: list[Submap]
     describe_seconds: float = 0.0
+
+    def nearest(self, x: float, y: float) -> Submap:
+        """The submap whose centre is nearest (x, y): the one that holds a scan taken there."""
+        return min(self.submaps, key=lambda s: math.hypot(s.origin[0] - x, s.origin[1] - y))
 
     def select(self, region: Optional[SearchRegion]) -> list[Submap]:
         """Submaps to search: all for a global region (or None); else those whose footprint comes
@@ -378,6 +384,32 @@ def covariance_at_base(covariance: np.ndarray, T_map_sensor: np.ndarray, T_map_b
 # ----------------------------------------------------------------------------- results
 
 
+@dataclass(frozen=True)
+class SearchBudget:
+    """How much the search of one query may spend (with the recipe's pose verification).
+
+    quick_points: query points of the quick fine stage and check at every start (all places of
+                  the BEV search are compared, not the first confident one: ambiguity).
+    refine:       the best quick starts, distinct poses, refined (up to fine_points of the query's
+                  fine points: more add time, not accuracy) and verified fully.
+    max_seconds:  [s] a registration (the fallback after the starts) begins only when it is
+                  expected (the running mean of the last ones) to end within this much of the
+                  query's search; the answer is then the best verified pose so far.
+    """
+
+    quick_points: int = 1000
+    refine: int = 2
+    fine_points: int = 8000
+    max_seconds: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.quick_points < 10 or self.refine < 1 or self.fine_points < self.quick_points:
+            raise ValueError(f"search budget needs quick_points >= 10, refine >= 1 and fine_points >= quick_points, "
+                             f"got {self}")
+        if not (math.isfinite(self.max_seconds) and self.max_seconds > 0):
+            raise ValueError(f"search budget max_seconds must be > 0, got {self.max_seconds}")
+
+
 class FrameError(RuntimeError):
     """A transform a query needs (base <- sensor at its stamp) is not available."""
 
@@ -409,13 +441,26 @@ class QueryJob:
 
 @dataclass
 class Candidate:
-    """One searched submap's registration, as a base pose in the map."""
+    """One pose the search tried (a start's fine stage, or a submap's registration), as a base
+    pose in the map. With pose verification `confidence` is the verified P(right), times the
+    ambiguity factor for the best candidate (see Relocalizer._ranked)."""
 
     T_map_base: np.ndarray
     confidence: float
     num_inliers: int
     submap_index: int
     agrees: bool                 # within the search region's gate of the prediction
+    verification: Any = None     # cvsd_model.verify.Verification with verify.enabled
+    #: The most likely distinct alternative's P(right) (0: none); `confidence` accounts for all.
+    ambiguity: float = 0.0
+    refined: bool = True         # False: only the quick fine stage of a start ran
+
+    @property
+    def reasons(self) -> tuple[str, ...]:
+        out = tuple(self.verification.reasons) if self.verification is not None else ()
+        if self.ambiguity > 0.05:
+            out += (f"ambiguous: a distinct pose fits with probability {self.ambiguity:.2f}",)
+        return out
 
 
 @dataclass
@@ -446,6 +491,8 @@ class Localization:
     #: Seconds per step of the search: "starts" (place search or prediction), "fine_starts" (the
     #: fine stage from them), and when no start settled it "describe", "screen", "register".
     timings: dict[str, float] = field(default_factory=dict)
+    #: What speaks against the pose (pose verification's reasons, ambiguity), for diagnostics.
+    reasons: tuple[str, ...] = ()
 
 
 @dataclass
@@ -534,6 +581,7 @@ class Relocalizer:
         resolve_frames: Callable[[QueryJob], QueryJob] | None = None,
         map_cache: Any = None,
         place_search: Any = None,
+        budget: SearchBudget | None = None,
         on_localization: Callable[[Localization], None] | None = None,
         on_map: Callable[[SubmapMap], None] | None = None,
         on_error: Callable[[str, str, Any], None] | None = None,
@@ -556,6 +604,7 @@ class Relocalizer:
         self.resolve_frames = resolve_frames or (lambda job: job)
         self.map_cache = map_cache
         self.place_search = place_search      # cvsd_ros.bev_search.BevSettings, or None
+        self.budget = budget or SearchBudget()
         self._bev: Any = None
         self.on_localization = on_localization or (lambda loc: None)
         self.on_map = on_map or (lambda m: None)
@@ -572,6 +621,8 @@ class Relocalizer:
         self._closed = False
         self._threads: list[threading.Thread] = []
         self._map: SubmapMap | None = None
+        self._target: Any = None              # cvsd_model.fine.FineTarget of the whole map
+        self._register_rate = 1.5e-5          # running seconds per submap point of a fallback registration
         self._screen_index: tuple[str, Any] | None = None
         self.last_map_from_cache = False
         self._stats = RelocalizerStats()
@@ -674,16 +725,25 @@ class Relocalizer:
                 self._stats.last_error = f"map{(' ' + source) if source else ''}: {exc}"
                 self._stats.state = self._stats.state if self._map is not None else "waiting_for_map"
             raise
+        finite = points[np.isfinite(points[:, :3]).all(axis=1)]
         bev = None
         if self.place_search is not None:
             from cvsd_ros.bev_search import BevIndex
 
-            bev = BevIndex(points[np.isfinite(points[:, :3]).all(axis=1)], self.place_search)
+            bev = BevIndex(finite, self.place_search)
+        target = None
+        if self.registrator.config.fine.enabled:
+            # Starts are aligned and verified against the whole map (one target, not one per
+            # submap: a scan near a tile's edge is judged by all the map around it).
+            target = self.registrator.fine_map_target(finite)
+            if self.registrator.config.verify.enabled:
+                target.surface_variation  # noqa: B018 - computed here, in the map worker, not in a query
         lo = np.min([s.bounds[:2] for s in prepared.submaps], axis=0)
         hi = np.max([s.bounds[2:] for s in prepared.submaps], axis=0)
         with self._lock:
             self._map = prepared
             self._bev = bev
+            self._target = target
             self.last_map_from_cache = cached
             # Anchors belong to the old map; a new map is searched from scratch.
             self.policy.clear()
@@ -721,7 +781,9 @@ class Relocalizer:
     def _start_poses(self, current: SubmapMap, region: SearchRegion, job: QueryJob,
                      bev) -> list[tuple[Submap, np.ndarray, str]]:
         """Poses to start the fine stage from, with the submap to align against: the prediction
-        (tracking), else the places the BEV search finds (cvsd_ros.bev_search) in the region."""
+        (tracking), else the places the BEV search finds (cvsd_ros.bev_search) in the region.
+        A place is a level base pose (base_frame's z is up, REP 103), so a sensor tilted in
+        its mount starts tilted (T_map_sensor = T_map_base T_base_sensor)."""
         if not self.registrator.config.fine.enabled:
             return []  # the confidence of a fine-stage start is its fitness: only with a recipe that has one
         if region.reason == "tracking" and region.predicted is not None and not region.is_global:
@@ -733,52 +795,137 @@ class Relocalizer:
             return [(submap, T_map_sensor, "prediction")]
         if bev is None:
             return []
-        query_near = np.hypot(job.points[:, 0], job.points[:, 1]) < 20.0
-        query_ground = float(np.percentile(job.points[query_near, 2], 5)) if query_near.any() else 0.0
+        # The BEV search and the heights work on the scan in the (level) base frame.
+        xyz = job.points[:, :3].astype(np.float64)
+        xyz = xyz[np.isfinite(xyz).all(axis=1)]
+        level = xyz @ job.T_base_sensor[:3, :3].T + job.T_base_sensor[:3, 3]
+        query_near = np.hypot(level[:, 0], level[:, 1]) < 20.0
+        query_ground = float(np.percentile(level[query_near, 2], 5)) if query_near.any() else 0.0
         starts = []
-        for place in bev.locate(job.points):
+        for place in bev.locate(level):
             if not region.is_global and math.hypot(place.x - region.centre_xy[0],
                                                     place.y - region.centre_xy[1]) > region.radius:
                 continue
             submap = min(current.submaps, key=lambda s: math.hypot(s.origin[0] - place.x, s.origin[1] - place.y))
             local = submap.points
             near = np.hypot(local[:, 0] + submap.origin[0] - place.x, local[:, 1] + submap.origin[1] - place.y) < 20.0
-            # Height: the ground under the place in the map, less the ground under the sensor in
+            # Height: the ground under the place in the map, less the ground under the base in
             # the query (a LiDAR's own height is unknown here).
             z = (np.percentile(local[near, 2], 5) + submap.origin[2] if near.any() else 0.0) - query_ground
             T = np.eye(4)
             T[:2, :2] = [[math.cos(place.yaw), -math.sin(place.yaw)], [math.sin(place.yaw), math.cos(place.yaw)]]
             T[:3, 3] = [place.x, place.y, z]
-            starts.append((submap, T, "place"))
+            starts.append((submap, T @ job.T_base_sensor, "place"))
         return starts
 
-    def _fine_candidate(self, source: torch.Tensor, submap: Submap, T_map_sensor0: np.ndarray,
-                        T_sensor_base: np.ndarray, region: SearchRegion):
-        """The recipe's fine stage from a start pose, `source` = Registrator.fine_source of the
-        query: (Candidate, result-like, submap, T_map_sensor)."""
-        from cvsd_model.fine import fitness_confidence
+    def _fine_candidate(self, prepared: tuple, source: torch.Tensor, T_map_sensor0: np.ndarray,
+                        T_sensor_base: np.ndarray, region: SearchRegion, *, rays=None,
+                        max_points: int | None = None, max_map_points: int | None = None, refined: bool = True):
+        """The recipe's fine stage from a start pose against the whole map, and (with
+        verify.enabled) the verification of its pose. `prepared` = (SubmapMap, its FineTarget),
+        `source` = Registrator.fine_source of the query: (Candidate, result-like, nearest
+        submap, T_map_sensor)."""
+        from cvsd_model.fine import fine_align, fitness_confidence
 
-        T0 = T_map_sensor0.copy()
-        T0[:3, 3] -= submap.origin
-        fine = self.registrator.fine(source, submap.descriptors, T0)
         cfg = self.registrator.config.fine
-        confidence = fitness_confidence(fine.fitness, cfg.fitness_midpoint, cfg.fitness_scale)
+        current, target = prepared
         src = source.detach().cpu().double().numpy()
-        target = self.registrator.fine_target(submap.descriptors)  # prepared by fine(): its KD-tree
-        moved = np.ascontiguousarray(src @ fine.transform[:3, :3].T + fine.transform[:3, 3])
-        index, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=cfg.num_threads)
-        inlier = np.asarray(sq) < cfg.inlier_distance ** 2
-        tgt = target.points[np.asarray(index, dtype=np.int64)[inlier]]
-        result = RegistrationResult(
-            transform=fine.transform, confidence=confidence, num_correspondences=int(src.shape[0]),
-            num_inliers=int(inlier.sum()), inlier_source_points=src[inlier], inlier_target_points=tgt,
-            fine={"fitness": fine.fitness, "rmse": fine.rmse, "start_fitness": fine.start_fitness,
-                  "accepted": float(fine.accepted)})
-        T_map_sensor = np.asarray(fine.transform, dtype=np.float64).copy()
-        T_map_sensor[:3, 3] += submap.origin
+        fine = fine_align(src, target, T_map_sensor0, cfg)
+        fine_info = {"fitness": fine.fitness, "rmse": fine.rmse, "start_fitness": fine.start_fitness,
+                     "accepted": float(fine.accepted)}
+        T_map_sensor = np.asarray(fine.transform, dtype=np.float64)
+        if self.registrator.config.verify.enabled:
+            verified = self.registrator.verify(src, target, T_map_sensor, rays=rays, max_points=max_points,
+                                               max_map_points=max_map_points)
+            result = RegistrationResult(
+                transform=T_map_sensor, confidence=verified.confidence, num_correspondences=int(src.shape[0]),
+                num_inliers=verified.evidence.inliers, fine=fine_info, fine_hessian=fine.hessian,
+                verification=verified)
+        else:
+            verified = None
+            confidence = fitness_confidence(fine.fitness, cfg.fitness_midpoint, cfg.fitness_scale)
+            moved = np.ascontiguousarray(src @ T_map_sensor[:3, :3].T + T_map_sensor[:3, 3])
+            index, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=cfg.num_threads)
+            inlier = np.asarray(sq) < cfg.inlier_distance ** 2
+            tgt = target.points[np.asarray(index, dtype=np.int64)[inlier]]
+            result = RegistrationResult(
+                transform=T_map_sensor, confidence=confidence, num_correspondences=int(src.shape[0]),
+                num_inliers=int(inlier.sum()), inlier_source_points=src[inlier], inlier_target_points=tgt,
+                fine=fine_info)
+        submap = current.nearest(T_map_sensor[0, 3], T_map_sensor[1, 3])
         T_map_base = T_map_sensor @ T_sensor_base
-        candidate = Candidate(T_map_base, confidence, result.num_inliers, submap.index, region.agrees(T_map_base))
+        candidate = Candidate(T_map_base, float(result.confidence), result.num_inliers, submap.index,
+                              region.agrees(T_map_base), verification=verified, refined=refined)
         return candidate, result, submap, T_map_sensor
+
+    def _verified_starts(self, prepared: tuple, source: torch.Tensor, starts, rays, T_sensor_base: np.ndarray,
+                         region: SearchRegion, deadline: float) -> list:
+        """Every start through a quick fine stage and check (budget.quick_points of the query's
+        fine points), then the `budget.refine` best distinct ones again with every point from
+        their quick pose. All are candidates: the refined ones with their full verification, the
+        rest with their quick one (they enter the comparison for ambiguity)."""
+        verify_cfg = self.registrator.config.verify
+        order = torch.randperm(int(source.shape[0]), generator=torch.Generator().manual_seed(self.registrator.config.seed))
+        quick_source = source[order[:self.budget.quick_points]]
+        source = source[order[:self.budget.fine_points]]
+        # The quick check samples the map in proportion to the query points it reads.
+        quick_map = max(10, verify_cfg.max_map_points * self.budget.quick_points // verify_cfg.max_points)
+        quick = [self._fine_candidate(prepared, quick_source, T0, T_sensor_base, region, rays=rays,
+                                      max_points=self.budget.quick_points, max_map_points=quick_map, refined=False)
+                 for _, T0, _ in starts]
+        quick.sort(key=lambda c: c[0].confidence, reverse=True)
+        refined, out = [], []
+        for candidate, _, submap, T_map_sensor in quick:
+            if len(refined) < self.budget.refine and (not refined or time.perf_counter() < deadline) and all(
+                    distinct(T_map_sensor, r[3], verify_cfg.distinct_translation, verify_cfg.distinct_rotation_deg)
+                    for r in refined):
+                refined.append(self._fine_candidate(prepared, source, T_map_sensor, T_sensor_base, region, rays=rays))
+            else:
+                out.append((candidate, _, submap, T_map_sensor))
+        return refined + out
+
+    def _ranked(self, candidates: list, threshold: float) -> list:
+        """Best first (a confident result that agrees with the prediction, then confidence,
+        inliers; a refined start before its quick twin). With pose verification each
+        candidate's confidence is cvsd_model.verify.exclusive_confidence of its verified
+        P(right) against the distinct poses among the others (the most likely candidate of each
+        distinct pose): two places that fit alike leave the scan's place open."""
+        cfg = self.registrator.config.verify
+        if cfg.enabled:
+            verified = sorted((c for c in candidates if c[0].verification is not None),
+                              key=lambda c: c[0].verification.confidence, reverse=True)
+            for c in verified:
+                # One alternative per distinct pose: the most likely candidate of each cluster.
+                alternatives: list = []
+                for o in verified:
+                    if o is c or not distinct(o[3], c[3], cfg.distinct_translation, cfg.distinct_rotation_deg):
+                        continue
+                    if all(distinct(o[3], a[3], cfg.distinct_translation, cfg.distinct_rotation_deg) for a in alternatives):
+                        alternatives.append(o)
+                p_alt = [a[0].verification.confidence for a in alternatives]
+                c[0].ambiguity = max(p_alt, default=0.0)
+                c[0].confidence = exclusive_confidence(c[0].verification.confidence, p_alt)
+        return sorted(candidates, key=lambda c: (c[0].confidence >= threshold and c[0].agrees, c[0].confidence,
+                                                 c[0].refined, c[0].num_inliers), reverse=True)
+
+    def _settles(self, candidates: list, threshold: float) -> bool:
+        """Whether the best verified start (after the ambiguity factor) is confident and agrees."""
+        if not candidates:
+            return False
+        best = self._ranked(candidates, threshold)[0][0]
+        return bool(best.confidence >= threshold and best.agrees)
+
+    def _covariance(self, result: RegistrationResult, submap: Submap, T_map_sensor: np.ndarray) -> np.ndarray:
+        """Covariance of T_map_sensor: from the verified pose's point-to-plane information (a
+        degenerate direction gets a large variance), else from the registration's inlier pairs
+        (pose_covariance); the floor is added either way."""
+        if result.verification is not None:
+            covariance = information_covariance(result.verification.evidence)
+            if self.covariance_floor is not None:
+                covariance = np.minimum(covariance + np.diag(self.covariance_floor.variances()), MAX_VARIANCE)
+            return covariance
+        return pose_covariance(result.inlier_source_points, np.asarray(result.inlier_target_points) + submap.origin,
+                               T_map_sensor, floor=self.covariance_floor)
 
     def localize(self, job: QueryJob | np.ndarray) -> Localization:
         """Register one query against the current map (raises RuntimeError without a map,
@@ -786,7 +933,8 @@ class Relocalizer:
         describe)."""
         if not isinstance(job, QueryJob):
             job = QueryJob(points=np.asarray(job, dtype=np.float32))
-        current = self._map
+        with self._lock:
+            current, prepared = self._map, (self._map, self._target)
         if current is None:
             raise RuntimeError("no map loaded yet")
         try:
@@ -803,6 +951,8 @@ class Relocalizer:
             candidates: list[tuple[Candidate, RegistrationResult, Submap, np.ndarray]] = []
             failures = []
             T_sensor_base = se3_inverse(job.T_base_sensor)
+            verifying = self.registrator.config.verify.enabled
+            deadline = start + self.budget.max_seconds
             # A start pose (odometry's prediction, or a place from the BEV search) and the fine
             # stage answer most queries at a fraction of a registration's cost: they need only
             # the query's voxel points, not its descriptors. The query is described, and
@@ -819,7 +969,9 @@ class Relocalizer:
 
             starts = self._start_poses(current, region, job, bev)
             lap("starts")
-            settled, query = False, None
+            settled, query, rays = False, None, None
+            if verifying:
+                rays = self.registrator.query_rays(job.points)
             if starts:
                 source = self.registrator.fine_source(job.points)
                 if source is None:  # (cvsd) the fine points come with the descriptors: describe once
@@ -827,18 +979,32 @@ class Relocalizer:
                     source = query.extras.get("dense_points", query.points)
                 if source.shape[0] == 0:  # nothing left to align (e.g. all beyond fpfh.max_range)
                     starts = []
-                # Best place first; the first confident start that agrees settles the query (the
-                # fitness behind its confidence does not rank two right poses, and the places
-                # after it cost a fine stage each).
-                for submap, T0, _ in starts:
-                    candidates.append(self._fine_candidate(source, submap, T0, T_sensor_base, region))
-                    if candidates[-1][0].confidence >= threshold and candidates[-1][0].agrees:
-                        settled = True
-                        break
-                lap("fine_starts")
+                if verifying:
+                    candidates += self._verified_starts(prepared, source, starts, rays, T_sensor_base, region, deadline)
+                    lap("fine_starts")
+                    settled = self._settles(candidates, threshold)
+                else:
+                    # Without verification the fine stage's fitness is the confidence: best place
+                    # first, the first confident start that agrees settles the query.
+                    for _, T0, _ in starts:
+                        candidates.append(self._fine_candidate(prepared, source, T0, T_sensor_base, region))
+                        if candidates[-1][0].confidence >= threshold and candidates[-1][0].agrees:
+                            settled = True
+                            break
+                    lap("fine_starts")
             screened = len(current.select(region))
             submaps: list[Submap] = []
-            if not settled:
+            # With verification the registrations must fit the budget: a registration is expected
+            # to take the running seconds-per-map-point of the last ones times its submap's points
+            # (matching every dense map point dominates; describing the query comes first).
+            query_rate = 0.0  # this query's own seconds per submap point, once one registration ran
+
+            def fits(submap: Submap | None = None) -> bool:
+                size = len(submap.points) if submap is not None else min(len(s.points) for s in current.submaps)
+                rate = max(self._register_rate, query_rate)
+                return not verifying or time.perf_counter() + rate * size < deadline
+
+            if not settled and fits():
                 if query is None:
                     query = self.registrator.describe(job.points, role="source")
                 lap("describe")
@@ -858,16 +1024,27 @@ class Relocalizer:
             for submap in submaps:
                 if self._closed:
                     raise Cancelled("registration abandoned")
+                if candidates and not fits(submap):
+                    continue  # not within the time budget: answer with what was verified
+                began = time.perf_counter()
                 try:
-                    result = self.registrator.register(query, submap.descriptors)
+                    result = self.registrator.register(query, submap.descriptors, verify_pose=False)
                 except ValueError as exc:  # e.g. no correspondences with this tile
                     failures.append(str(exc))
                     continue
+                finally:
+                    query_rate = max(query_rate, (time.perf_counter() - began) / max(len(submap.points), 1))
+                    self._register_rate = 0.5 * self._register_rate + 0.5 * query_rate
                 T_map_sensor = np.asarray(result.transform, dtype=np.float64).copy()
                 T_map_sensor[:3, 3] += submap.origin
+                if verifying:  # against the whole map, as the starts are (a submap's edge is not the map's)
+                    source_points = query.extras.get("dense_points", query.points)
+                    result.verification = self.registrator.verify(source_points, prepared[1], T_map_sensor, rays=rays)
+                    result.confidence = result.verification.confidence
                 T_map_base = T_map_sensor @ T_sensor_base
-                candidate = Candidate(T_map_base, float(result.confidence), int(result.num_inliers),
-                                      submap.index, region.agrees(T_map_base))
+                inliers = result.verification.evidence.inliers if result.verification else result.num_inliers
+                candidate = Candidate(T_map_base, float(result.confidence), int(inliers),
+                                      submap.index, region.agrees(T_map_base), verification=result.verification)
                 candidates.append((candidate, result, submap, T_map_sensor))
             if submaps:
                 lap("register")
@@ -887,17 +1064,12 @@ class Relocalizer:
                 self._stats.state = "registration_failed"
             raise
         seconds = time.perf_counter() - start
-        # Best first: a confident result that agrees with the prediction, then confidence, inliers.
-        candidates.sort(key=lambda c: (c[0].confidence >= threshold and c[0].agrees, c[0].confidence,
-                                       c[0].num_inliers), reverse=True)
+        candidates = self._ranked(candidates, threshold)
         best, result, submap, T_map_sensor = candidates[0]
         confident = bool(best.confidence >= threshold)
         verdict = self.policy.record(region, confident, best.T_map_base, job.T_odom_base)
         accepted = verdict == "accepted"
-        covariance = pose_covariance(result.inlier_source_points,
-                                     np.asarray(result.inlier_target_points) + submap.origin, T_map_sensor,
-                                     floor=self.covariance_floor)
-        covariance = covariance_at_base(covariance, T_map_sensor, best.T_map_base)
+        covariance = covariance_at_base(self._covariance(result, submap, T_map_sensor), T_map_sensor, best.T_map_base)
         T_map_odom = None if job.T_odom_base is None else best.T_map_base @ se3_inverse(job.T_odom_base)
         aligned = len({c[2].index for c in candidates})
         localization = Localization(
@@ -906,7 +1078,7 @@ class Relocalizer:
             num_inliers=best.num_inliers, num_correspondences=int(result.num_correspondences),
             covariance=covariance, submap_index=submap.index, submaps_searched=aligned,
             submaps_screened=screened, search=region, candidates=[c[0] for c in candidates],
-            registration_seconds=seconds, result=result, timings=timings,
+            registration_seconds=seconds, result=result, timings=timings, reasons=best.reasons,
         )
         with self._lock:
             self._stats.queries_registered += 1

@@ -100,7 +100,8 @@ def test_describing_for_one_side_of_register_changes_no_result(shared_data, impl
     assert torch.equal(tgt.points, full_tgt.extras["dense_points"])
     assert torch.equal(tgt.features, full_tgt.extras["dense_features"])
     a = reg.register(source, target)                 # describes by role
-    b = reg.register(full_src, full_tgt)
+    # The pose verification reads the raw source's rays: give the described source the same ones.
+    b = reg.register(full_src, full_tgt, rays=reg.query_rays(source))
     # (ICP's two-thread reductions may differ in the last bits between calls)
     np.testing.assert_allclose(a.transform, b.transform, rtol=0, atol=1e-9)
     assert a.num_inliers == b.num_inliers and a.confidence == pytest.approx(b.confidence, abs=1e-9)

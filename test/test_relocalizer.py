@@ -1,22 +1,29 @@
 """cvsd_ros.relocalizer: map tiling, priors, covariance, gating and the latest-wins worker.
 
-Scenes come from cvsd_model.sim (ray-cast town, exact ground truth). A query is a crop of the
-map moved into a sensor frame by a known transform T_map_query (plus range-like noise), so the
-expected answer is known independently of the registration code.
+Scenes come from cvsd_model.sim (ray-cast town, exact ground truth). The map is a 32-beam
+sensor's drive through the town; a query is a live scan of another sensor (a VLP-16) ray-cast at
+a pose that drive never visited, at any heading, so the expected answer (the pose it was cast
+from) is known independently of the registration code and the scan does not fit its map by
+construction. `crop_query` (map points around a pose) stays as a labelled variant only.
+Registration runs the node's default recipe (config/relocalization.yaml).
 """
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from cvsd_model.config import load_config
 from cvsd_model.geometry import weighted_kabsch
 from cvsd_model.registration import Registrator
-from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene
+from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene, simulate_scan
+from cvsd_model.sim.scenarios import unvisited_poses
 from cvsd_ros.relocalizer import (
     MAX_VARIANCE,
     MapSettings,
@@ -29,15 +36,18 @@ from cvsd_ros.relocalizer import (
 )
 from cvsd_ros.tracking import Hint, SearchRegion
 
-# A reduced recipe: the pipeline is the paper's, the sizes are cut so a registration takes about
-# a second on two shared cores. The tests check the node logic, not the recipe's accuracy.
+# A reduced paper recipe (no fine stage, no pose verification) for tests of map handling and
+# worker mechanics that need a registration, not an accurate one.
 FAST_RECIPE = {
     "ransac.num_hypotheses": 3000,
     "matching.num_superpoints": 1024,
     "matching.top_k": 384,
     "fpfh.voxel_size": 0.5,
 }
+#: The node's default recipe: what relocalizes live scans of another sensor.
+PRODUCT_RECIPE = load_config(Path(__file__).resolve().parents[1] / "config" / "relocalization.yaml")
 ONE_SUBMAP = MapSettings(voxel_size=0.3, submap_size=0.0, submap_overlap=0.0, min_submap_points=200)
+TOWN_SEED = 3
 
 
 def yaw_transform(x: float, y: float, z: float, yaw: float) -> np.ndarray:
@@ -48,18 +58,45 @@ def yaw_transform(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     return T
 
 
-def make_town_map(seed: int = 3, offset=(0.0, 0.0)) -> np.ndarray:
-    """A 40 m simulated town mapped from six drive poses, shifted by `offset` in XY."""
-    scene = make_urban_scene(seed=seed, size_m=40.0)
+@functools.lru_cache(maxsize=8)
+def town_scene(seed: int = TOWN_SEED):
+    return make_urban_scene(seed=seed, size_m=40.0)
+
+
+def town_drive(scene) -> np.ndarray:
+    """The mapping drive: six street poses (the 32-beam mapper stood only here)."""
+    return scene.random_sensor_poses(6, seed=11)
+
+
+def make_town_map(seed: int = TOWN_SEED, offset=(0.0, 0.0)) -> np.ndarray:
+    """A 40 m simulated town mapped by a 32-beam sensor from six drive poses, shifted by `offset` in XY."""
+    scene = town_scene(seed)
     lidar = SpinningLidar(beams=32, horizontal_resolution_deg=0.5, max_range=40.0)
-    cloud = make_map(scene, scene.random_sensor_poses(6, seed=11), lidar, voxel_size=0.3)
+    cloud = make_map(scene, town_drive(scene), lidar, voxel_size=0.3)
     cloud[:, 0] += offset[0]
     cloud[:, 1] += offset[1]
     return cloud
 
 
+def live_poses(count: int, seed: int, town_seed: int = TOWN_SEED) -> np.ndarray:
+    """Street poses of the town the drive never visited (>= 3 m away), at any heading, in its
+    middle (|x| <= 10 m of the 40 m town: the map holds most of what the scan sees)."""
+    scene = town_scene(town_seed)
+    return unvisited_poses(scene, town_drive(scene), count, seed, min_distance=3.0, x_range=(-10.0, 10.0))
+
+
+def live_query(T_map_sensor: np.ndarray, seed: int = 0, town_seed: int = TOWN_SEED, offset=(0.0, 0.0),
+               beams: int = 16) -> np.ndarray:
+    """A live scan (sensor frame) of a `beams`-beam LiDAR (VLP-16 by default, not the 32-beam
+    mapper) at T_map_sensor in the town shifted by `offset`."""
+    T = np.asarray(T_map_sensor, dtype=np.float64).copy()
+    T[:2, 3] -= offset
+    return simulate_scan(town_scene(town_seed), SpinningLidar(beams=beams), T, seed=seed)
+
+
 def crop_query(map_points: np.ndarray, T_map_query: np.ndarray, radius: float = 30.0, seed: int = 0) -> np.ndarray:
-    """Map points within `radius` (XY) of the sensor, expressed in the sensor frame, 2 cm noise."""
+    """Labelled variant, not a relocalization query: map points within `radius` (XY) of the
+    sensor, in the sensor frame, 2 cm noise (it fits its map by construction)."""
     rng = np.random.default_rng(seed)
     near = map_points[np.linalg.norm(map_points[:, :2] - T_map_query[:2, 3], axis=1) < radius]
     local = (near[:, :3].astype(np.float64) - T_map_query[:3, 3]) @ T_map_query[:3, :3]
@@ -80,7 +117,7 @@ def town() -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def registrator() -> Registrator:
-    return Registrator(**FAST_RECIPE)
+    return Registrator(PRODUCT_RECIPE)
 
 
 class CountingRegistrator(Registrator):
@@ -98,10 +135,10 @@ class CountingRegistrator(Registrator):
         self.describe_calls += 1
         return super().describe(points, **kwargs)
 
-    def register(self, source, target):
+    def register(self, source, target, **kwargs):
         self.started.release()
         assert self.gate.wait(30), "test gate never opened"
-        return super().register(source, target)
+        return super().register(source, target, **kwargs)
 
 
 # ----------------------------------------------------------------------------- map handling
@@ -258,14 +295,15 @@ def test_covariance_caps_directions_the_inliers_do_not_constrain():
 
 
 def test_localize_recovers_a_known_pose_with_confidence(town, registrator):
-    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5)
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.9)
     prepared = relocalizer.load_map(town)
     assert len(prepared.submaps) == 1 and prepared.num_points <= len(town)
-    T_true = yaw_transform(3.0, -2.0, 1.8, 2.2)
-    loc = relocalizer.localize(crop_query(town, T_true))
+    T_true = live_poses(1, seed=21)[0]
+    loc = relocalizer.localize(live_query(T_true, seed=1))
     rte, rre = pose_errors(loc.transform, T_true)
     assert rte < 0.3 and rre < 1.0, (rte, rre)
-    assert loc.accepted and loc.confidence > 0.9 and loc.num_inliers >= 12
+    # Verified inliers: sampled query points on the map at the pose (of up to verify.max_points).
+    assert loc.accepted and loc.confidence > 0.9 and loc.num_inliers >= 500
     assert np.all(np.linalg.eigvalsh(loc.covariance) > 0)
     assert math.sqrt(loc.covariance[0, 0]) < 0.2  # a good fit gives a tight position covariance
     stats = relocalizer.stats()
@@ -273,16 +311,17 @@ def test_localize_recovers_a_known_pose_with_confidence(town, registrator):
 
 
 def test_submaps_hint_and_gating(registrator):
-    """Two different towns 100 m apart: the query from the second is found in its tile; a hint
+    """Two different towns 100 m apart: a live scan in the second is found in its tile; a hint
     at the first town restricts the search there and the (wrong) result is not accepted."""
     town_a = make_town_map(seed=3)
     town_b = make_town_map(seed=4, offset=(100.0, 0.0))
     settings = MapSettings(voxel_size=0.3, submap_size=50.0, submap_overlap=0.0, min_submap_points=200)
-    relocalizer = Relocalizer(registrator, settings, min_confidence=0.5)
+    relocalizer = Relocalizer(registrator, settings, min_confidence=0.9)
     prepared = relocalizer.load_map(np.vstack([town_a, town_b]))
     assert len(prepared.submaps) >= 2
-    T_true = yaw_transform(98.0, 3.0, 1.8, -0.7)
-    query = crop_query(town_b, T_true)
+    T_true = live_poses(1, seed=23, town_seed=4)[0]  # a pose the registration places (15 of 20 are)
+    T_true[0, 3] += 100.0
+    query = live_query(T_true, seed=23, town_seed=4, offset=(100.0, 0.0))
 
     loc = relocalizer.localize(query)
     assert loc.submaps_searched == len(prepared.submaps)
@@ -290,7 +329,8 @@ def test_submaps_hint_and_gating(registrator):
     assert loc.accepted and rte < 0.3 and rre < 1.0, (rte, rre, loc.confidence)
     assert prepared.submaps[loc.submap_index].bounds[0] > 60  # the tile over town B
 
-    relocalizer.set_hint(Hint(yaw_transform(100.0, 0.0, 0.0, 0.0), 0.0, math.pi), None, min_radius=5.0)
+    near_robot = yaw_transform(T_true[0, 3] + 2.0, T_true[1, 3] - 1.0, 0.0, 0.0)   # 2.2 m off, no heading
+    relocalizer.set_hint(Hint(near_robot, 0.0, math.pi), None, min_radius=5.0)
     loc = relocalizer.localize(query)
     assert loc.submaps_searched == 1 and loc.accepted and loc.search.reason == "hint"
     # An accepted pose anchors the next search on it (no odometry: the fix itself).
@@ -324,15 +364,15 @@ def test_map_descriptors_are_cached_per_map():
 
 
 def test_worker_newest_query_wins_and_submit_never_blocks(town):
-    registrator = CountingRegistrator(**FAST_RECIPE)
+    registrator = CountingRegistrator(PRODUCT_RECIPE)
     results, errors = [], []
-    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5,
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.9,
                               on_localization=results.append, on_error=lambda *a: errors.append(a))
     relocalizer.load_map(town)
     relocalizer.start()
     try:
-        poses = [yaw_transform(x, 0.0, 1.8, 0.3 * x) for x in range(5)]
-        queries = [QueryJob(crop_query(town, T, seed=i), stamp=i) for i, T in enumerate(poses)]
+        poses = live_poses(5, seed=23)
+        queries = [QueryJob(live_query(T, seed=i), stamp=i) for i, T in enumerate(poses)]
         registrator.gate.clear()
         assert relocalizer.submit_query(queries[0]) == "queued"
         assert registrator.started.acquire(timeout=30)  # the worker is inside register, held
@@ -363,9 +403,9 @@ def test_worker_waits_for_a_map_then_answers_the_newest_query(town, registrator)
     relocalizer = Relocalizer(registrator, ONE_SUBMAP, on_localization=results.append, on_map=maps.append)
     relocalizer.start()
     try:
-        T = yaw_transform(1.0, 1.0, 1.8, -1.0)
-        relocalizer.submit_query(QueryJob(crop_query(town, T, seed=1), stamp="old"))
-        relocalizer.submit_query(QueryJob(crop_query(town, T, seed=2), stamp="new"))
+        T = live_poses(1, seed=24)[0]
+        relocalizer.submit_query(QueryJob(live_query(T, seed=1), stamp="old"))
+        relocalizer.submit_query(QueryJob(live_query(T, seed=2), stamp="new"))
         assert relocalizer.wait_idle(1.0)  # nothing to do without a map
         assert relocalizer.stats().state == "waiting_for_map" and not results
         relocalizer.submit_map(town, "test")
@@ -390,7 +430,7 @@ def test_worker_survives_bad_maps_and_bad_queries(town, registrator):
         assert relocalizer.map is good_map  # the previous map stays in use
         relocalizer.submit_query(QueryJob(np.zeros((5, 4), np.float32)))  # too few points
         assert relocalizer.wait_idle(60)
-        relocalizer.submit_query(QueryJob(crop_query(town, np.eye(4) @ yaw_transform(0, 0, 1.8, 0.4))))
+        relocalizer.submit_query(QueryJob(live_query(live_poses(1, seed=25)[0], seed=3)))
         assert relocalizer.wait_idle(60)
     finally:
         relocalizer.stop()
@@ -432,10 +472,10 @@ def test_base_frame_pose_and_map_to_odom_follow_the_extrinsic_and_odometry(town,
         job.T_base_sensor, job.T_odom_base = T_base_sensor, T_odom_base
         return job
 
-    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5, resolve_frames=resolve)
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.9, resolve_frames=resolve)
     relocalizer.load_map(town)
-    T_map_sensor = yaw_transform(3.0, -2.0, 1.8, 2.2)
-    loc = relocalizer.localize(crop_query(town, T_map_sensor))
+    T_map_sensor = live_poses(1, seed=21)[0]
+    loc = relocalizer.localize(live_query(T_map_sensor, seed=4))
     T_map_base = T_map_sensor @ np.linalg.inv(T_base_sensor)
     assert loc.accepted
     rte, rre = pose_errors(loc.T_map_base, T_map_base)
@@ -498,8 +538,9 @@ def test_a_wrong_hint_widens_until_the_robot_is_found(registrator):
     relocalizer = Relocalizer(registrator, settings, min_confidence=0.9,
                               search=SearchSettings(widen_after=1, widen_factor=3.0))
     prepared = relocalizer.load_map(np.vstack([town_a, town_b]))
-    T_true = yaw_transform(98.0, 3.0, 1.8, -0.7)
-    query = crop_query(town_b, T_true)
+    T_true = live_poses(1, seed=23, town_seed=4)[0]  # a pose the registration places (15 of 20 are)
+    T_true[0, 3] += 100.0
+    query = live_query(T_true, seed=23, town_seed=4, offset=(100.0, 0.0))
     relocalizer.set_hint(Hint(yaw_transform(-5.0, 0.0, 0.0, 0.0), 0.0, math.pi), None, min_radius=10.0)
     outcomes = []
     for _ in range(4):
@@ -518,10 +559,10 @@ def test_a_wrong_hint_widens_until_the_robot_is_found(registrator):
 def test_stale_queries_are_dropped_and_counted(town, registrator):
     now = {"ns": 100 * 1_000_000_000}
     results = []
-    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5, max_scan_age=1.0,
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.9, max_scan_age=1.0,
                               now_ns=lambda: now["ns"], on_localization=results.append)
     relocalizer.load_map(town)
-    query = crop_query(town, yaw_transform(1.0, 0.0, 1.8, 0.2))
+    query = live_query(live_poses(1, seed=26)[0], seed=5)
     assert relocalizer.submit_query(QueryJob(query, stamp=95 * 1_000_000_000)) == "stale"
     assert relocalizer.submit_query(QueryJob(query, stamp=0)) == "queued"           # unstamped: age unknown
     relocalizer.start()
@@ -530,7 +571,7 @@ def test_stale_queries_are_dropped_and_counted(town, registrator):
         # A fresh query that turns stale while it waits in the slot is dropped when its turn comes.
         relocalizer.submit_query(QueryJob(query, stamp=int(99.5 * 1_000_000_000)))
         assert relocalizer.wait_idle(60)
-        relocalizer.registrator = CountingRegistrator(**FAST_RECIPE)
+        relocalizer.registrator = CountingRegistrator(PRODUCT_RECIPE)
         relocalizer.registrator.gate.clear()
         relocalizer.submit_query(QueryJob(query, stamp=int(100.2 * 1e9)))
         assert relocalizer.registrator.started.acquire(timeout=30)  # held inside register
@@ -559,10 +600,10 @@ def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town)
                 assert self.hold_release.wait(60)
             return super().describe(points, **kwargs)
 
-    registrator = SlowMapRegistrator(**FAST_RECIPE)
+    registrator = SlowMapRegistrator(PRODUCT_RECIPE)
     registrator.hold_release = threading.Event()
     results, maps = [], []
-    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.5,
+    relocalizer = Relocalizer(registrator, ONE_SUBMAP, min_confidence=0.9,
                               on_localization=results.append, on_map=maps.append)
     relocalizer.load_map(town)
     map_a = relocalizer.map
@@ -572,8 +613,8 @@ def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town)
         relocalizer.submit_map(make_town_map(seed=8), "B")
         assert registrator.holding.wait(30)
         assert relocalizer.stats().map_describing
-        T = yaw_transform(-2.0, 1.0, 1.8, 0.9)
-        relocalizer.submit_query(QueryJob(crop_query(town, T), stamp=1))
+        T = live_poses(1, seed=27)[0]
+        relocalizer.submit_query(QueryJob(live_query(T, seed=6), stamp=1))
         deadline = time.monotonic() + 60
         while not results and time.monotonic() < deadline:
             time.sleep(0.05)

@@ -22,3 +22,33 @@ def write_markdown_section(path: Path, key: str, title: str, body: str) -> None:
         text = f"# Benchmarks\n\n## {title}\n\n" + block + "\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
+
+
+def cpu_flags() -> list[str]:
+    """Which of avx512f / avx512_bf16 / amx_bf16 this CPU lists (timings differ by them)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return []
+    flags: set[str] = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags |= set(line.split(":", 1)[1].split())
+    return [f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+
+
+def run_record(command: str, repo: Path) -> dict:
+    """What a benchmark ran on: date, machine, CPU flags, load average, the command, the commit
+    (and whether the tree had changes)."""
+    import datetime
+    import os
+    import platform
+    import subprocess
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True).stdout.strip()
+
+    return {"date": datetime.date.today().isoformat(),
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPU threads, no GPU used",
+            "cpu_flags": cpu_flags(), "load_average": os.getloadavg()[0], "command": command,
+            "commit": git("rev-parse", "--short", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}

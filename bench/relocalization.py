@@ -1,0 +1,395 @@
+#!/usr/bin/env python3
+"""Relocalization with live scans: the node's relocalizer, no prior, any heading, on simulated
+towns and real sequences; calibration of the pose verification's confidence.
+
+Every query is a live scan, never a crop of the map:
+- simulated: a 300 m town (cvsd_model.sim.scenarios.TownScenario) mapped by a 64-beam drive
+  every 10 m over its western two thirds; queries ray-cast from a VLP-16, an HDL-32, an
+  OS1-128 and a 70 deg solid-state sensor at street poses the drive never visited (>= 3 m
+  from every drive pose), at a uniformly random heading, anywhere in the town (so some are at
+  the map's edge or outside it); plus scans of another town (outside the map by construction).
+- real: keyframe sequences (cvsd_model.datasets.keyframes): a map from some keyframes, queries
+  from the others; each labelled positive / edge / negative by its overlap with the map at its
+  reference pose; plus scans of sequences recorded elsewhere (negatives). A query whose
+  reference disagrees with the map (the fine stage from the reference moves it more than
+  0.25 m or 1 deg) is left out and counted: such a reference cannot say whether a pose is
+  right. Real queries get the roll and pitch of their reference plus 0.5 deg noise (what an
+  IMU gives; base_frame is level): never their position or heading.
+
+Splits (settings and the confidence weights are chosen on "calibration", reported on "report";
+no scan is in both):
+  calibration: town seed 7 (+ town 107 as outside scans); HKU_1, HKU_2 (Livox Avia), KAIST03 (Ouster)
+  report:      town seed 11 (+ town 111); livox_avia_handheld (../shared/data), HKU_MB (Avia),
+               Riverside02 (Ouster OS1-64, MulRan)
+The HKU / KAIST / Riverside keyframes are public (github.com/daxuanzi515/Fast-LIO2_SC-SLAM,
+`output/` and `ros_ws/src/aloam_velodyne/utils/sample_data/`, FAST-LIO2 + SC-PGO poses, no
+licence file: benchmark use only, nothing is copied into this repository); give their folders
+with --sequences DIR (DIR/<name>/Scans, DIR/<name>/optimized_poses.txt), see docs/benchmarks.md.
+
+    .venv/bin/python bench/relocalization.py --split calibration --calibrate --sequences /work/data/fastlio_sc
+    .venv/bin/python bench/relocalization.py --split report --sequences /work/data/fastlio_sc
+    .venv/bin/python bench/relocalization.py --from-json bench/results/relocalization_report.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from cvsd_model.eval.report import run_record, write_markdown_section  # noqa: E402
+
+SHARED = REPO.parent / "shared" / "data"
+SIM_KINDS = ("vlp16", "hdl32e", "os1_128", "solid_state")
+SIM = {"calibration": (7, 107), "report": (11, 111)}
+#: name -> (folder under --sequences, or an absolute path; relocalization_cases keywords)
+SEQUENCES = {
+    "HKU_1": ("HKU_1_bag", {"split": "time", "map_share": 0.6}),
+    "HKU_2": ("HKU_2_bag", {"split": "time", "map_share": 0.6}),
+    "KAIST03": ("KAIST03", {"split": "interleave", "stride": 2}),
+    "livox_avia_handheld": (str(SHARED / "livox_avia_handheld"), {"split": "interleave", "stride": 3}),
+    "HKU_MB": ("HKU_MB_2020-09-20-13-34-51_bag", {"split": "time", "map_share": 0.6}),
+    "Riverside02": ("new_Riverside02_bag_331", {"split": "interleave", "stride": 3}),
+}
+REAL = {"calibration": ("HKU_1", "HKU_2", "KAIST03"), "report": ("livox_avia_handheld", "HKU_MB", "Riverside02")}
+#: negatives for a map: scans of sequences recorded elsewhere (same split)
+ELSEWHERE = {"HKU_1": "KAIST03", "HKU_2": "KAIST03", "KAIST03": "HKU_2",
+             "livox_avia_handheld": "Riverside02", "HKU_MB": "Riverside02", "Riverside02": "HKU_MB"}
+RIGHT = (1.0, 2.0)            # [m], [deg]: a pose within this is right
+REFERENCE_CHECK = (0.25, 1.0)  # the fine stage from a usable reference moves it less than this
+
+
+# ----------------------------------------------------------------------------- the relocalizer
+
+
+def node_relocalizer(cache_dir: Path | None):
+    """The relocalizer with register_node's defaults (config/register_node.yaml, the product recipe)."""
+    import yaml
+
+    from cvsd_model.config import load_config
+    from cvsd_model.registration import Registrator
+    from cvsd_ros.bev_search import BevSettings
+    from cvsd_ros.map_cache import MapCache
+    from cvsd_ros.relocalizer import CovarianceFloor, MapSettings, Relocalizer
+    from cvsd_ros.tracking import SearchSettings
+
+    node = yaml.safe_load((REPO / "config" / "register_node.yaml").read_text())["register_node"]["ros__parameters"]
+    registrator = Registrator(load_config(REPO / "config" / node["recipe_file"]))
+    settings = MapSettings(voxel_size=node["map_voxel_size"], submap_size=node["submap_size"],
+                           submap_overlap=node["submap_overlap"], min_submap_points=node["min_submap_points"])
+    cache = MapCache(cache_dir) if cache_dir else None
+    floor = CovarianceFloor(node["covariance_floor_position"], math.radians(node["covariance_floor_rotation_deg"]))
+    return Relocalizer(registrator, settings, min_confidence=node["min_confidence"], screen_keep=node["screen_keep"],
+                       search=SearchSettings(), covariance_floor=floor, map_cache=cache,
+                       place_search=BevSettings() if node["place_search"] == "bev" else None)
+
+
+def level_base(T_map_sensor: np.ndarray, rng, noise_deg: float = 0.5) -> np.ndarray:
+    """T_base_sensor of a level base frame at the sensor with its heading: the sensor's roll and
+    pitch in the map (plus `noise_deg` of noise about x and y), no translation, no yaw."""
+    R = T_map_sensor[:3, :3]
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    c, s = math.cos(-yaw), math.sin(-yaw)
+    level = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+    ax, ay = np.radians(rng.normal(0.0, noise_deg, 2))
+    Rx = np.array([[1, 0, 0], [0, math.cos(ax), -math.sin(ax)], [0, math.sin(ax), math.cos(ax)]])
+    Ry = np.array([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
+    T = np.eye(4)
+    T[:3, :3] = Rx @ Ry @ level
+    return T
+
+
+def run_query(reloc, points: np.ndarray, T_true: np.ndarray | None, T_base_sensor: np.ndarray) -> dict:
+    """One global relocalization (no prior): the outcome and every candidate's evidence."""
+    from cvsd_model.eval.metrics import registration_errors
+    from cvsd_model.verify import features
+    from cvsd_ros.relocalizer import QueryJob
+
+    reloc.set_hint(None)
+    t0 = time.perf_counter()
+    loc = reloc.localize(QueryJob(points=np.asarray(points, dtype=np.float32), T_base_sensor=T_base_sensor))
+    seconds = time.perf_counter() - t0
+    T_true_base = None if T_true is None else T_true @ np.linalg.inv(T_base_sensor)
+    row = {"accepted": bool(loc.accepted), "confidence": float(loc.confidence), "seconds": seconds,
+           "timings": {k: round(v, 4) for k, v in loc.timings.items()}, "points": int(len(points)),
+           "reasons": list(loc.reasons), "ambiguity": float(loc.candidates[0].ambiguity)}
+    if T_true_base is not None:
+        rte, rre = registration_errors(loc.T_map_base, T_true_base)
+        row.update(rte=rte, rre=rre, right=bool(rte <= RIGHT[0] and rre <= RIGHT[1]))
+    row["candidates"] = []
+    for c in loc.candidates:
+        if c.verification is None:
+            continue
+        entry = {"features": [float(v) for v in features(c.verification.evidence)], "refined": c.refined,
+                 "p": float(c.verification.confidence)}
+        if T_true_base is not None:
+            rte, rre = registration_errors(c.T_map_base, T_true_base)
+            entry["right"] = bool(rte <= RIGHT[0] and rre <= RIGHT[1])
+        else:
+            entry["right"] = False
+        row["candidates"].append(entry)
+    return row
+
+
+# ----------------------------------------------------------------------------- the cases
+
+
+def sim_rows(reloc, split: str, per_kind: int, outside: int, cache_dir: Path, progress) -> list[dict]:
+    from cvsd_model.sim.scenarios import TownScenario
+
+    seed, other_seed = SIM[split]
+    town = _cached_town(seed, cache_dir)
+    t0 = time.perf_counter()
+    reloc.load_map(town.map_points, f"town{seed}")
+    prepare = time.perf_counter() - t0
+    rows = []
+    for kind in SIM_KINDS:
+        for k, q in enumerate(town.live_queries(kind, per_kind, seed=seed * 100 + SIM_KINDS.index(kind))):
+            row = run_query(reloc, q.points, q.T_map_sensor, np.eye(4))
+            rows.append({"set": f"sim town {seed}", "kind": kind, "label": q.label, "overlap": q.overlap, **row})
+            progress(rows[-1])
+        for points in _outside_scans(other_seed, kind, outside):
+            row = run_query(reloc, points, None, np.eye(4))
+            rows.append({"set": f"sim town {seed}", "kind": kind, "label": "outside", "overlap": 0.0, **row})
+            progress(rows[-1])
+    for r in rows:
+        r["map_prepare_seconds"] = prepare
+    return rows
+
+
+def _outside_scans(seed: int, kind: str, count: int) -> list[np.ndarray]:
+    """Live scans of `kind` in another town (seed): outside the map by construction."""
+    from cvsd_model.datasets.pair_sources import make_sim_sensor
+    from cvsd_model.sim import make_urban_scene, simulate_scan
+    from cvsd_model.sim.scenarios import unvisited_poses
+
+    scene = make_urban_scene(seed=seed, size_m=300.0)
+    poses = unvisited_poses(scene, np.zeros((0, 4, 4)), count, seed=seed + SIM_KINDS.index(kind))
+    return [simulate_scan(scene, make_sim_sensor(kind), T, seed=k) for k, T in enumerate(poses)]
+
+
+def _cached_town(seed: int, cache_dir: Path, mapped_fraction: float = 2 / 3):
+    """TownScenario.build(seed, 300 m, 64-beam drive every 10 m), its map cached as .npz."""
+    from cvsd_model.sim import make_urban_scene
+    from cvsd_model.sim.scenarios import TownScenario
+
+    path = cache_dir / "bench" / f"reloc_town{seed}_300m_hdl64e_{mapped_fraction:.3f}.npz"
+    if path.is_file():
+        data = np.load(path)
+        scene = make_urban_scene(seed=seed, size_m=300.0)
+        return TownScenario(scene, data["map_points"], data["drive"], "hdl64e", tuple(data["mapped_x"]))
+    print(f"building town {seed} (300 m, 64-beam drive every 10 m over {mapped_fraction:.0%} of it) ...", flush=True)
+    town = TownScenario.build(seed, 300.0, mapped_fraction=mapped_fraction)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, map_points=town.map_points, drive=town.drive, mapped_x=np.array(town.mapped_x))
+    return town
+
+
+def real_rows(reloc, split: str, sequences: Path | None, max_queries: int, outside: int, progress) -> tuple[list, list]:
+    """(rows, skipped sequences with the reason)."""
+    from cvsd_model.datasets.keyframes import KeyframeSequence, relocalization_cases
+    from cvsd_model.eval.metrics import registration_errors
+    from cvsd_model.fine import fine_align
+
+    rows, skipped = [], []
+    for name in REAL[split]:
+        seq = _sequence(name, sequences)
+        if isinstance(seq, str):
+            skipped.append({"sequence": name, "why": seq})
+            continue
+        folder, kwargs = SEQUENCES[name]
+        map_points, cases, frames = relocalization_cases(seq, **kwargs)
+        t0 = time.perf_counter()
+        reloc.load_map(map_points, name)
+        prepare = time.perf_counter() - t0
+        rng = np.random.default_rng(len(name))
+        by_label = {}
+        for c in cases:
+            by_label.setdefault(c.label, []).append(c)
+        chosen = []
+        for label, group in sorted(by_label.items()):
+            step = max(1, math.ceil(len(group) / max_queries))
+            chosen += group[::step]
+        cfg = reloc.registrator.config.fine
+        unusable = 0
+        for case in chosen:
+            points = seq.points(case.query)
+            source = reloc.registrator.fine_source(points).numpy().astype(np.float64)
+            moved = fine_align(source, reloc._target, case.T_map_sensor, cfg)
+            dt, dr = registration_errors(moved.transform, case.T_map_sensor)
+            if case.label != "negative" and (dt > REFERENCE_CHECK[0] or dr > REFERENCE_CHECK[1]):
+                unusable += 1
+                continue
+            T_base_sensor = level_base(case.T_map_sensor, rng)
+            T_true = case.T_map_sensor if case.label != "negative" else None
+            row = run_query(reloc, points, T_true, T_base_sensor)
+            rows.append({"set": name, "kind": _sensor_kind(name), "label": case.label, "overlap": case.overlap,
+                         "query": case.query, "reference_moved_m": dt, "map_prepare_seconds": prepare,
+                         "map_keyframes": int(len(frames)), **row})
+            progress(rows[-1])
+        other = _sequence(ELSEWHERE[name], sequences)
+        if not isinstance(other, str):
+            for k in np.linspace(0, len(other) - 1, outside).astype(int):
+                T_base_sensor = level_base(other.poses[k], rng)
+                row = run_query(reloc, other.points(int(k)), None, T_base_sensor)
+                rows.append({"set": name, "kind": _sensor_kind(name), "label": "outside", "overlap": 0.0,
+                             "query": f"{ELSEWHERE[name]}:{k}", "map_prepare_seconds": prepare, **row})
+                progress(rows[-1])
+        skipped.append({"sequence": name, "why": f"{unusable} queries left out: reference disagrees with the map"})
+    return rows, skipped
+
+
+def _sequence(name: str, sequences: Path | None):
+    from cvsd_model.datasets.keyframes import KeyframeSequence
+
+    folder = SEQUENCES[name][0]
+    root = Path(folder) if os.path.isabs(folder) else (sequences / folder if sequences else None)
+    if root is None:
+        return "not given (--sequences)"
+    if not root.is_dir():
+        return f"{root} not found"
+    return KeyframeSequence.load(root)
+
+
+def _sensor_kind(name: str) -> str:
+    return "ouster" if name in ("KAIST03", "Riverside02") else "livox_avia"
+
+
+# ----------------------------------------------------------------------------- calibration
+
+
+def calibrate(rows: list[dict], threshold: float, degenerate_constraint: float) -> dict:
+    from cvsd_model.eval.calibration import fit_weights, shift_for_precision
+    from cvsd_model.verify import FEATURES, determined
+
+    X = np.array([c["features"] for r in rows for c in r["candidates"]])
+    y = np.array([c["right"] for r in rows for c in r["candidates"]])
+    factor = np.array([determined(math.expm1(x[FEATURES.index("log_constraint")]), degenerate_constraint) for x in X])
+    fitted = fit_weights(X, y)
+    shifted = shift_for_precision(fitted, X, y, threshold=threshold, factor=factor)
+    return {"weights": shifted.as_config(), "fitted_bias": fitted.bias, "bias_shift": shifted.bias_shift,
+            "candidates": int(len(y)), "right": int(y.sum()), "log_loss": fitted.log_loss}
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def summary(rows: list[dict]) -> list[dict]:
+    out = []
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["set"], r["kind"]), []).append(r)
+    for (name, kind), group in groups.items():
+        entry = {"set": name, "kind": kind, "queries": len(group)}
+        for label in ("positive", "edge", "negative", "outside"):
+            g = [r for r in group if r["label"] == label]
+            entry[label] = {"count": len(g), "accepted_right": sum(r["accepted"] and r.get("right", False) for r in g),
+                            "accepted_wrong": sum(r["accepted"] and not r.get("right", False) for r in g),
+                            "right_rejected": sum((not r["accepted"]) and r.get("right", False) for r in g)}
+        times = [r["seconds"] for r in group]
+        entry["seconds_median"], entry["seconds_max"] = float(np.median(times)), float(np.max(times))
+        out.append(entry)
+    return out
+
+
+def markdown(report: dict) -> str:
+    rows = report["rows"]
+    lines = [f"Command: `{report['record']['command']}` at commit {report['record']['commit']}"
+             f"{' (with uncommitted changes)' if report['record'].get('dirty') else ''}, {report['record']['date']};"
+             f" {report['record']['machine']}, CPU flags {', '.join(report['record']['cpu_flags']) or 'none'} of"
+             f" avx512f / avx512_bf16 / amx_bf16, load average {report['record']['load_average']:.1f} at start.",
+             f"Split: **{report['split']}**. Relocalizer with register_node's defaults (product recipe"
+             " config/relocalization.yaml with its pose verification, BEV place search, min_confidence"
+             f" {report['min_confidence']}), no prior, any heading. A pose is right within {RIGHT[0]:g} m /"
+             f" {RIGHT[1]:g} deg; 'outside' are scans recorded elsewhere (no right pose exists).", "",
+             "| set | sensor | positive: accepted right | edge: accepted right / wrong | negative + outside: accepted (wrong) | right but rejected | time median / max [s] |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for e in summary(rows):
+        p, edge, n, o = e["positive"], e["edge"], e["negative"], e["outside"]
+        rejected = p["right_rejected"] + edge["right_rejected"]
+        lines.append(f"| {e['set']} | {e['kind']} | {p['accepted_right']} / {p['count']} |"
+                     f" {edge['accepted_right']} / {edge['accepted_wrong']} of {edge['count']} |"
+                     f" {n['accepted_right'] + n['accepted_wrong'] + o['accepted_wrong']} of {n['count'] + o['count']} |"
+                     f" {rejected} | {e['seconds_median']:.2f} / {e['seconds_max']:.2f} |")
+    wrong = [r for r in rows if r["accepted"] and not r.get("right", False)]
+    accepted = [r for r in rows if r["accepted"]]
+    lines += ["", f"Accepted poses: {len(accepted)}, of them wrong (or outside the map): {len(wrong)}."]
+    if report.get("skipped"):
+        lines.append("Sequences: " + "; ".join(f"{s['sequence']}: {s['why']}" for s in report["skipped"]) + ".")
+    if report.get("calibration"):
+        c = report["calibration"]
+        lines.append(f"Calibrated on {c['candidates']} candidate poses ({c['right']} right): weights {c['weights']}"
+                     f" (bias lowered by {c['bias_shift']:.2f} for at most 1 wrong in 100 at {report['min_confidence']}).")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--split", choices=("calibration", "report"), default="report")
+    parser.add_argument("--sequences", type=Path, help="folder holding the fetched keyframe sequences")
+    parser.add_argument("--sim-per-kind", type=int, default=25, help="simulated queries per sensor kind")
+    parser.add_argument("--outside", type=int, default=5, help="scans from elsewhere per sensor kind / sequence")
+    parser.add_argument("--real-per-label", type=int, default=25, help="real queries per label and sequence")
+    parser.add_argument("--no-sim", action="store_true")
+    parser.add_argument("--no-real", action="store_true")
+    parser.add_argument("--calibrate", action="store_true", help="fit the confidence weights on this split's poses")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--cache-dir", type=Path, default=Path.home() / ".cache" / "cvsd_ros")
+    parser.add_argument("--json", type=Path, help="where the rows go (default bench/results/relocalization_SPLIT.json;"
+                        " written even with --no-write when given)")
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "benchmarks.md")
+    parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--from-json", type=Path)
+    args = parser.parse_args(argv)
+    if args.from_json:
+        report = json.loads(args.from_json.read_text())
+    else:
+        import torch
+        from tqdm import tqdm
+
+        torch.set_num_threads(args.threads)
+        record = run_record(".venv/bin/python bench/relocalization.py " + " ".join(sys.argv[1:] if argv is None else argv), REPO)
+        reloc = node_relocalizer(args.cache_dir / "maps")
+        bar = tqdm(desc=f"relocalization ({args.split})", unit="query")
+
+        def progress(row):
+            bar.update(1)
+            bar.set_postfix_str(f"{row['set']} {row['kind']} {row['label']} acc={row['accepted']} "
+                                f"right={row.get('right', '-')} {row['seconds']:.1f}s")
+
+        rows, skipped = [], []
+        if not args.no_sim:
+            rows += sim_rows(reloc, args.split, args.sim_per_kind, args.outside, args.cache_dir, progress)
+        if not args.no_real:
+            real, skipped = real_rows(reloc, args.split, args.sequences, args.real_per_label, args.outside, progress)
+            rows += real
+        bar.close()
+        report = {"split": args.split, "record": record, "min_confidence": reloc.min_confidence,
+                  "weights": dict(vars(reloc.registrator.config.verify.weights)), "rows": rows, "skipped": skipped}
+        if args.calibrate:
+            report["calibration"] = calibrate(rows, reloc.min_confidence,
+                                              reloc.registrator.config.verify.degenerate_constraint)
+            print("verify.weights for config/relocalization.yaml:", json.dumps(report["calibration"]["weights"]))
+        path = args.json or REPO / "bench" / "results" / f"relocalization_{args.split}.json"
+        if args.json or not args.no_write:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(report, indent=1) + "\n")
+    text = markdown(report)
+    print(text)
+    if not args.no_write:
+        write_markdown_section(args.out, f"relocalization-{report['split']}",
+                               f"Relocalization with live scans ({report['split']} split)", text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
