@@ -368,47 +368,28 @@ def memory_reading(s: dict, duration_s: float) -> str:
 # superpoints, 3000 hypotheses), so that describing the map once fits on two shared cores.
 LARGE_MAP_SETTINGS = {"voxel_size": 0.5, "submap_size": 100.0, "submap_overlap": 60.0, "min_submap_points": 500}
 LARGE_RECIPE = dict(FAST_RECIPE)
-LARGE_DATA_VERSION = 2
-
-
-def street_drive(scene, spacing_m: float, lateral_m: float = 1.5) -> np.ndarray:
-    """Map-drive poses along every street of the scene, one every `spacing_m`, alternately
-    `lateral_m` left and right of the centre line, heading along the street."""
-    import math
-
-    poses = []
-    for x0, y0, x1, y1 in scene.street_segments:
-        length = math.hypot(x1 - x0, y1 - y0)
-        d = np.array([x1 - x0, y1 - y0]) / length
-        n = np.array([-d[1], d[0]])
-        c, s = d
-        for k, along in enumerate(np.arange(spacing_m / 2, length - spacing_m / 2, spacing_m)):
-            T = np.eye(4)
-            T[:2, :2] = [[c, -s], [s, c]]
-            T[:2, 3] = np.array([x0, y0]) + along * d + (lateral_m if k % 2 else -lateral_m) * n
-            T[2, 3] = 1.8
-            poses.append(T)
-    return np.array(poses)
+LARGE_DATA_VERSION = 3
 
 
 def crop_query(map_points: np.ndarray, T_map_sensor: np.ndarray, radius: float, rng) -> np.ndarray:
-    """A query cut from the map: map points within `radius` (XY) of the sensor, in the sensor
-    frame, with 2 cm noise (the rule of test_relocalizer's crops; dropping points of a voxelised
-    map would thin its voxel grid, which a live scan's voxelisation does not)."""
+    """The labelled crop variant (`--query-kind crop`), not a relocalization query: map points
+    within `radius` (XY) of the sensor, in the sensor frame, with 2 cm noise (the rule of
+    test_relocalizer's crops). It fits its map by construction."""
     near = map_points[np.linalg.norm(map_points[:, :2] - T_map_sensor[:2, 3], axis=1) < radius]
     local = (near[:, :3].astype(np.float64) - T_map_sensor[:3, 3]) @ T_map_sensor[:3, :3]
     local += rng.normal(0.0, 0.02, local.shape)
     return np.c_[local, near[:, 3]].astype(np.float32)
 
 
-def make_query(kind: str, scene, lidar, map_points, T, seed: int, radius: float) -> np.ndarray:
+def make_query(kind: str, scene, sensor: str, map_points, T, seed: int, radius: float) -> np.ndarray:
+    """A live scan of `sensor` (cvsd_model.datasets.pair_sources.make_sim_sensor) ray-cast at T
+    (the default), or the crop variant."""
+    from cvsd_model.datasets.pair_sources import make_sim_sensor
     from cvsd_model.sim import simulate_scan
 
-    rng = np.random.default_rng(seed)
     if kind == "crop":
-        return crop_query(map_points, T, radius, rng)
-    scan = simulate_scan(scene, lidar, T, seed=seed)
-    return scan[np.linalg.norm(scan[:, :2], axis=1) < radius]
+        return crop_query(map_points, T, radius, np.random.default_rng(seed))
+    return simulate_scan(scene, make_sim_sensor(sensor), T, seed=seed)
 
 
 def large_map_data(args) -> dict:
@@ -419,9 +400,11 @@ def large_map_data(args) -> dict:
     from tqdm import tqdm
 
     from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene
+    from cvsd_model.sim.scenarios import street_drive, unvisited_poses
 
-    name = (f"town{args.town_seed}_{args.size_m:g}m_q{args.queries}x{args.query_kind}_t{args.tracks}x{args.track_steps}"
-            f"_v{LARGE_DATA_VERSION}.npz")
+    sensors = args.query_sensors.split(",")
+    name = (f"town{args.town_seed}_{args.size_m:g}m_q{args.queries}x{args.query_kind}-{'-'.join(sensors)}"
+            f"_t{args.tracks}x{args.track_steps}_v{LARGE_DATA_VERSION}.npz")
     path = args.cache_dir / "bench" / name
     if path.is_file():
         data = dict(np.load(path))
@@ -438,9 +421,10 @@ def large_map_data(args) -> dict:
     from cvsd_model.sim.scenes import voxel_downsample_with_intensity
 
     map_points = voxel_downsample_with_intensity(np.concatenate(clouds), 0.5)
-    query_lidar = SpinningLidar(beams=32, max_range=50.0)
-    poses = scene.random_sensor_poses(args.queries, seed=args.town_seed + 1)
-    queries = [make_query(args.query_kind, scene, query_lidar, map_points, T, 10_000 + k, 30.0)
+    # Global queries: live scans of sensors unlike the 32-beam mapper (cycled), at street poses
+    # the drive never visited, at any heading.
+    poses = unvisited_poses(scene, drive, args.queries, seed=args.town_seed + 1)
+    queries = [make_query(args.query_kind, scene, sensors[k % len(sensors)], map_points, T, 10_000 + k, 30.0)
                for k, T in enumerate(poses)]
     # Tracks: a start pose, then steps of 3 m along the heading; odometry drifts 1 % in distance
     # and 0.2 deg of yaw per step (seeded).
@@ -456,7 +440,7 @@ def large_map_data(args) -> dict:
                 T_odom = T_odom @ _step(3.0 * (1 + rng.normal(0.0, 0.01)), yaw)
             track_true.append(T)
             track_odom.append(T_odom.copy())
-            track_points.append(make_query(args.query_kind, scene, query_lidar, map_points, T,
+            track_points.append(make_query(args.query_kind, scene, sensors[j % len(sensors)], map_points, T,
                                            20_000 + 100 * j + k, 30.0))
     data = {"map_points": map_points, "drive": drive, "query_poses": poses,
             "query_sizes": np.array([len(q) for q in queries]), "query_points": np.concatenate(queries),
@@ -1146,7 +1130,11 @@ def main(argv: list[str] | None = None) -> int:
     large.add_argument("--keep", type=int, default=3, help="screen_keep: submaps registered after screening")
     large.add_argument("--tracks", type=int, default=3)
     large.add_argument("--track-steps", type=int, default=4)
-    large.add_argument("--query-kind", choices=("crop", "scan"), default="crop")
+    large.add_argument("--query-kind", choices=("scan", "crop"), default="scan",
+                       help="scan: live scans ray-cast at unvisited poses (default); crop: the labelled variant"
+                            " of map points around the pose")
+    large.add_argument("--query-sensors", default="vlp16,hdl32e,os1_128,solid_state",
+                       help="sensor kinds of the live queries, cycled (the map is a 32-beam drive)")
     large.add_argument("--min-confidence", type=float, default=0.9)
     large.add_argument("--threads", type=int, default=1,
                        help="torch / Open3D threads (1: on two shared cores, more threads were slower)")

@@ -92,21 +92,6 @@ def node_relocalizer(cache_dir: Path | None):
                        place_search=BevSettings() if node["place_search"] == "bev" else None)
 
 
-def level_base(T_map_sensor: np.ndarray, rng, noise_deg: float = 0.5) -> np.ndarray:
-    """T_base_sensor of a level base frame at the sensor with its heading: the sensor's roll and
-    pitch in the map (plus `noise_deg` of noise about x and y), no translation, no yaw."""
-    R = T_map_sensor[:3, :3]
-    yaw = math.atan2(R[1, 0], R[0, 0])
-    c, s = math.cos(-yaw), math.sin(-yaw)
-    level = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
-    ax, ay = np.radians(rng.normal(0.0, noise_deg, 2))
-    Rx = np.array([[1, 0, 0], [0, math.cos(ax), -math.sin(ax)], [0, math.sin(ax), math.cos(ax)]])
-    Ry = np.array([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
-    T = np.eye(4)
-    T[:3, :3] = Rx @ Ry @ level
-    return T
-
-
 def run_query(reloc, points: np.ndarray, T_true: np.ndarray | None, T_base_sensor: np.ndarray) -> dict:
     """One global relocalization (no prior): the outcome and every candidate's evidence."""
     from cvsd_model.eval.metrics import registration_errors
@@ -195,7 +180,7 @@ def _cached_town(seed: int, cache_dir: Path, mapped_fraction: float = 2 / 3):
 
 def real_rows(reloc, split: str, sequences: Path | None, max_queries: int, outside: int, progress) -> tuple[list, list]:
     """(rows, skipped sequences with the reason)."""
-    from cvsd_model.datasets.keyframes import KeyframeSequence, relocalization_cases
+    from cvsd_model.datasets.keyframes import level_base, relocalization_cases
     from cvsd_model.eval.metrics import registration_errors
     from cvsd_model.fine import fine_align
 
@@ -272,6 +257,7 @@ def calibrate(rows: list[dict], threshold: float, degenerate_constraint: float) 
 
     X = np.array([c["features"] for r in rows for c in r["candidates"]])
     y = np.array([c["right"] for r in rows for c in r["candidates"]])
+    # (the saturated log_constraint feature still holds the constraint where the factor acts)
     factor = np.array([determined(math.expm1(x[FEATURES.index("log_constraint")]), degenerate_constraint) for x in X])
     fitted = fit_weights(X, y)
     shifted = shift_for_precision(fitted, X, y, threshold=threshold, factor=factor)
@@ -300,6 +286,38 @@ def summary(rows: list[dict]) -> list[dict]:
     return out
 
 
+def targets(rows: list[dict]) -> list[tuple[str, str, bool]]:
+    """(target, measured, met) of issue 19 over these rows."""
+    def share(group):
+        hits = sum(r["accepted"] and r.get("right", False) for r in group)
+        return hits, len(group), (hits / len(group) if group else float("nan"))
+
+    out = []
+    for kind in SIM_KINDS:
+        hits, n, frac = share([r for r in rows if r["set"].startswith("sim") and r["kind"] == kind
+                               and r["label"] == "positive"])
+        if n:
+            out.append((f"simulated {kind}: accepted within 1 m / 2 deg >= 90 %", f"{hits} / {n} = {frac:.0%}", frac >= 0.9))
+    real = [r for r in rows if not r["set"].startswith("sim") and r["label"] == "positive"]
+    if real:
+        hits, n, frac = share(real)
+        out.append(("real revisits placed >= 90 %", f"{hits} / {n} = {frac:.0%}", frac >= 0.9))
+    narrow = [r for r in rows if r["kind"] in ("solid_state", "livox_avia") and r["label"] == "positive"]
+    if narrow:
+        hits, n, frac = share(narrow)
+        out.append(("narrow field of view (solid-state, real and simulated) >= 80 %", f"{hits} / {n} = {frac:.0%}",
+                    frac >= 0.8))
+    wrong = sum(r["accepted"] and not r.get("right", False) for r in rows)
+    out.append(("no wrong pose accepted (positives, edges, negatives, outside)", f"{wrong} of {len(rows)} queries",
+                wrong == 0))
+    times = np.array([r["seconds"] for r in rows])
+    medians = {k: float(np.median([r["seconds"] for r in rows if r["kind"] == k])) for k in {r["kind"] for r in rows}}
+    out.append(("every query <= 3 s, median <= 1 s per sensor kind (no prior, 2 cores)",
+                f"max {times.max():.2f} s; medians " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(medians.items())),
+                bool(times.max() <= 3.0 and max(medians.values()) <= 1.0)))
+    return out
+
+
 def markdown(report: dict) -> str:
     rows = report["rows"]
     lines = [f"Command: `{report['record']['command']}` at commit {report['record']['commit']}"
@@ -322,6 +340,19 @@ def markdown(report: dict) -> str:
     wrong = [r for r in rows if r["accepted"] and not r.get("right", False)]
     accepted = [r for r in rows if r["accepted"]]
     lines += ["", f"Accepted poses: {len(accepted)}, of them wrong (or outside the map): {len(wrong)}."]
+    lines += ["", "Targets (issue 19), positives = queries whose scan the map holds (overlap >= 0.5):", ""]
+    lines += [f"- {text}: {value} -> {'met' if ok else 'NOT met'}" for text, value, ok in targets(rows)]
+    lines += ["", "Evidence of the candidate poses (every pose the search verified; p5 / median / p95):", "",
+              "| feature | right poses | wrong poses |", "|---|---|---|"]
+    from cvsd_model.verify import FEATURES
+
+    cands = [c for r in rows for c in r["candidates"]]
+    for k, name in enumerate(list(FEATURES) + ["p (verified P(right))"]):
+        values = {flag: [c["features"][k] if k < len(FEATURES) else c["p"] for c in cands if c["right"] == flag]
+                  for flag in (True, False)}
+        cells = [" / ".join(f"{v:.2f}" for v in np.percentile(values[f], [5, 50, 95])) if values[f] else "-"
+                 for f in (True, False)]
+        lines.append(f"| {name} | {cells[0]} ({len(values[True])}) | {cells[1]} ({len(values[False])}) |")
     if report.get("skipped"):
         lines.append("Sequences: " + "; ".join(f"{s['sequence']}: {s['why']}" for s in report["skipped"]) + ".")
     if report.get("calibration"):

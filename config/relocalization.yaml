@@ -79,9 +79,9 @@ verify:
   # (ambiguity). Weights: placeholder until calibrated.
   enabled: true
   weights:
-    bias: -8.2733
-    agreement: 1.6985
-    structure_agreement: 5.7437
-    contradiction: -5.1737
-    contradicted_cell_share: -2.2561
-    log_constraint: 1.094
+    bias: -6.6622
+    agreement: 0.1369
+    structure_agreement: 6.8826
+    contradiction: -8.4086
+    contradicted_cell_share: -2.1565
+    log_constraint: 1.1003

@@ -26,6 +26,9 @@ import numpy as np
 #: Below this share of source points within inlier_distance of the target at the start pose,
 #: fine_align keeps the start without running ICP.
 MIN_START_FITNESS = 0.02
+#: ICP runs on the source points within this many max_correspondence_distance of the target at
+#: the start pose (see fine_align).
+NEAR_FACTOR = 3.0
 
 
 @dataclass
@@ -125,8 +128,6 @@ def fitness(source: np.ndarray, target: FineTarget, T: np.ndarray, inlier_distan
 def fine_align(source_points: np.ndarray, target: FineTarget, T0: np.ndarray, cfg) -> FineResult:
     """ICP (cfg.method) of `source_points` against `target` from T0; keeps T0 unless the result
     explains at least as many source points (fitness) as T0 does."""
-    import small_gicp
-
     src = np.ascontiguousarray(np.asarray(source_points, dtype=np.float64)[:, :3])
     T0 = np.asarray(T0, dtype=np.float64)
     start_fit, start_rmse = fitness(src, target, T0, cfg.inlier_distance, cfg.num_threads)
@@ -135,6 +136,29 @@ def fine_align(source_points: np.ndarray, target: FineTarget, T0: np.ndarray, cf
         # neighbour searches for points far from every target point are the slowest there are
         # (3 s instead of 0.1 s for a 20k-point query measured on a wrong coarse pose).
         return FineResult(T0, start_fit, start_rmse, start_fit, False, 0)
+    # ICP on the source points near the target at the start (within NEAR_FACTOR x the
+    # correspondence distance): the others cannot be matched by the first iterations anyway, and
+    # from a wrong start their neighbour searches, far from every target point, are the slowest
+    # there are (2.5 s of a 2.8 s registration measured on a 25k-point VLP-16 scan at the edge of
+    # a map). The fitness is still that of every source point.
+    near = _distances(src, target, T0, cfg.num_threads) < NEAR_FACTOR * cfg.max_correspondence_distance
+    T, iterations, H = _icp(src[near], target, T0, cfg, cfg.max_iterations)
+    fit, rmse = fitness(src, target, T, cfg.inlier_distance, cfg.num_threads)
+    if np.isfinite(T).all() and fit >= start_fit:
+        return FineResult(T, fit, rmse, start_fit, True, iterations, H)
+    return FineResult(T0, start_fit, start_rmse, start_fit, False, iterations)
+
+
+def _distances(src: np.ndarray, target: FineTarget, T: np.ndarray, num_threads: int) -> np.ndarray:
+    moved = np.ascontiguousarray(src @ T[:3, :3].T + T[:3, 3])
+    _, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=num_threads)
+    return np.sqrt(np.asarray(sq, dtype=np.float64))
+
+
+def _icp(src: np.ndarray, target: FineTarget, T0: np.ndarray, cfg, iterations: int):
+    """(T, iterations run, Hessian) of small_gicp's ICP (cfg.method) of src from T0."""
+    import small_gicp
+
     source = small_gicp.PointCloud(src)
     if cfg.method == "GICP":
         source_tree = small_gicp.KdTree(source, num_threads=cfg.num_threads)
@@ -143,14 +167,10 @@ def fine_align(source_points: np.ndarray, target: FineTarget, T0: np.ndarray, cf
     result = small_gicp.align(
         target.cloud, source, target.tree, init_T_target_source=T0, registration_type=cfg.method,
         max_correspondence_distance=cfg.max_correspondence_distance, num_threads=cfg.num_threads,
-        max_iterations=cfg.max_iterations,
+        max_iterations=iterations,
     )
-    T = np.asarray(result.T_target_source, dtype=np.float64)
-    fit, rmse = fitness(src, target, T, cfg.inlier_distance, cfg.num_threads)
-    if np.isfinite(T).all() and fit >= start_fit:
-        return FineResult(T, fit, rmse, start_fit, True, int(result.iterations),
-                          np.asarray(result.H, dtype=np.float64).copy())
-    return FineResult(T0, start_fit, start_rmse, start_fit, False, int(result.iterations))
+    return (np.asarray(result.T_target_source, dtype=np.float64), int(result.iterations),
+            np.asarray(result.H, dtype=np.float64).copy())
 
 
 def fitness_confidence(fit: float, midpoint: float, scale: float) -> float:

@@ -59,6 +59,10 @@ FEATURES = ("agreement", "structure_agreement", "contradiction", "contradicted_c
 
 #: Returns nearer than this [m] are no rays (the sensor's own housing, or the platform).
 MIN_RAY_RANGE = 0.3
+#: The log_constraint feature stops growing here [sampled inliers]: past it more constraint says
+#: more about the scan's size than about the pose (a 70 deg solid-state scan's right poses have
+#: 25-55, a 360 deg one's 400-700; uncapped, the calibration fitted right narrow scans 0.85).
+CONSTRAINT_SATURATION = 50.0
 
 
 @dataclass
@@ -251,7 +255,8 @@ def _visibility(rays: QueryRays, target, T: np.ndarray, cfg, max_map_points: int
 def features(evidence: PoseEvidence) -> np.ndarray:
     """The confidence model's inputs (FEATURES order)."""
     return np.array([evidence.agreement, evidence.structure_agreement, evidence.contradiction,
-                     evidence.contradicted_cell_share, math.log1p(max(evidence.constraint, 0.0))])
+                     evidence.contradicted_cell_share,
+                     math.log1p(min(max(evidence.constraint, 0.0), CONSTRAINT_SATURATION))])
 
 
 def confidence(evidence: PoseEvidence, cfg) -> float:

@@ -26,11 +26,15 @@ around the sensor and the map holds everywhere. This module finds where that pat
 Only positions matter here: the registration that follows is rotation invariant and finds the
 pose itself; the heading search only makes the position score sharp.
 
-Settings (bench/relocalization.py's selection run, simulated 300 m town, 30 live queries per
-kind, docs/benchmarks.md "Relocalization"): with the 40 m radius, 6 deg headings and no free
-term of before, a 70 deg solid-state scan's place was among the 16 returned for 10 of 30 queries;
-an 80 m radius 21, the free term (0.5) 22, 3 deg headings 25; spinning scans (VLP-16) stay 30 / 30
-at rank 1. A free weight of 1.0 lost VLP-16 places (26 / 30).
+Settings, chosen on the calibration split's town (seed 7, 300 m, mapped by a 64-beam drive;
+live scans at unvisited street poses, any heading; experiments run during issue 19, their
+scripts not kept): with the 40 m radius, 6 deg headings and no free term of before, a 70 deg
+solid-state scan's place was among the 16 returned for 10 of 30 queries; an 80 m radius 21, the
+free term (0.5) 22, 3 deg headings for narrow scans 25, while spinning scans (VLP-16) stayed 30 /
+30 at rank 1 (a free weight of 1.0 lost VLP-16 places: 26 / 30). Counting place and heading
+(within 4 m and 10 deg) over 40 solid-state queries: 28 found, 22 first; min_span 0.5 instead of
+1.0 and 10 m between a narrow scan's places: 30 found, 26 first; VLP-16 and OS1-128 (30 each)
+unchanged (30 found, 29-30 first). Finer cells (1 m) found 28 of 30 but cost 4x.
 
 Cost: headings x 2 FFTs of the map image, padded to a size of factors 2, 3 and 5 (`fft_size`):
 the 1 km bench town at 2 m cells is 665 x 602 cells, FFT 675 x 625 (0.7 s a query on 2 cores,
@@ -54,7 +58,7 @@ __all__ = ["BevSettings", "BevIndex", "PlaceCandidate", "fft_size", "structure_g
 @dataclass(frozen=True)
 class BevSettings:
     cell: float = 2.0               # [m] grid cell
-    min_span: float = 1.0           # [m] z extent of the points in a cell that makes it structure
+    min_span: float = 0.5           # [m] z extent of the points in a cell that makes it structure
     radius: float = 80.0            # [m] query points used, around the sensor
     yaw_step_deg: float = 6.0       # heading step of the kernels
     narrow_yaw_step_deg: float = 3.0   # ... for a scan covering less than narrow_azimuth_deg
@@ -69,13 +73,15 @@ class BevSettings:
     # 2nd 3, 5th 1, 14th 1 (a plain street). The relocalizer checks every one quickly (ambiguity).
     candidates: int = 16
     # [m] between two returned places; at most a quarter of the map's larger extent, so that a
-    # room-sized map still offers several places.
+    # room-sized map still offers several places. A narrow scan's places may lie closer
+    # (narrow_peak_separation): its cone fits many headings at neighbouring positions.
     peak_separation: float = 30.0
+    narrow_peak_separation: float = 10.0
     yaw_chunk: int = 15             # headings per FFT batch (bounds memory)
 
     def __post_init__(self) -> None:
         for name in ("cell", "min_span", "radius", "yaw_step_deg", "narrow_yaw_step_deg", "narrow_azimuth_deg",
-                     "peak_separation"):
+                     "peak_separation", "narrow_peak_separation"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"BEV search {name} must be > 0, got {value}")
@@ -207,11 +213,14 @@ class BevIndex:
         self._yaws = torch.arange(0.0, 2 * math.pi, math.radians(s.yaw_step_deg))
         self._narrow_yaws = torch.arange(0.0, 2 * math.pi, math.radians(s.narrow_yaw_step_deg))
 
+    def is_narrow(self, query_points: np.ndarray) -> bool:
+        """Whether the scan covers less than narrow_azimuth_deg of azimuth (a solid-state sensor)."""
+        query = torch.as_tensor(np.asarray(query_points, dtype=np.float64)[:, :3])
+        return azimuth_coverage_deg(query[torch.isfinite(query).all(dim=1)]) < self.settings.narrow_azimuth_deg
+
     def headings(self, query_points: np.ndarray) -> torch.Tensor:
         """The kernel headings [rad] searched for this query (narrow scans: the finer step)."""
-        query = torch.as_tensor(np.asarray(query_points, dtype=np.float64)[:, :3])
-        narrow = azimuth_coverage_deg(query[torch.isfinite(query).all(dim=1)]) < self.settings.narrow_azimuth_deg
-        return self._narrow_yaws if narrow else self._yaws
+        return self._narrow_yaws if self.is_narrow(query_points) else self._yaws
 
     def _kernels(self, query_points: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(structure, ground kernels (Y, k, k), the headings) of a (levelled) query."""
@@ -270,7 +279,9 @@ class BevIndex:
         kernels = self._kernels(query_points)
         best, best_yaw, yaws = self.score_image(query_points, kernels)
         best = torch.where(self._support, best, torch.full_like(best, -math.inf))
-        separation = max(1, int(round(self.peak_separation / s.cell)))
+        spacing = min(self.peak_separation, s.narrow_peak_separation) if len(yaws) == len(self._narrow_yaws) \
+            and s.narrow_yaw_step_deg != s.yaw_step_deg else self.peak_separation
+        separation = max(1, int(round(spacing / s.cell)))
         scores = best.clone()
         out: list[PlaceCandidate] = []
         min_gap = math.radians(s.heading_separation_deg)

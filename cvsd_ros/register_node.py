@@ -1062,9 +1062,10 @@ class RegisterNode(LifecycleNode):
                 f"confidence {loc.confidence:.3f} but {loc.search.reason} search disagrees with the odometry "
                 f"prediction beyond the gate: no pose published", throttle_duration_sec=2.0)
         else:
+            why = f": {'; '.join(loc.reasons)}" if loc.reasons else f" ({loc.num_inliers} inliers)"
             self.get_logger().warning(
-                f"confidence {loc.confidence:.3f} < min_confidence {self.relocalizer.min_confidence:.3f} "
-                f"({loc.num_inliers} inliers): no pose published", throttle_duration_sec=2.0)
+                f"confidence {loc.confidence:.3f} < min_confidence {self.relocalizer.min_confidence:.3f}"
+                f"{why}: no pose published", throttle_duration_sec=2.0)
         self.publish_diagnostics()
 
     def _attempt_message(self, loc: Localization) -> DiagnosticArray:
@@ -1079,6 +1080,7 @@ class RegisterNode(LifecycleNode):
         status.values = _key_values({
             "accepted": loc.accepted, "verdict": loc.verdict, "confidence": loc.confidence,
             "inliers": loc.num_inliers, "x": T[0, 3], "y": T[1, 3], "z": T[2, 3], "yaw_deg": math.degrees(yaw_of(T)),
+            "reasons": "; ".join(loc.reasons) or "none",
             "search": loc.search.reason, "submaps_searched": loc.submaps_searched,
             "submaps_screened": loc.submaps_screened, "registration_ms": loc.registration_seconds * 1e3,
             "candidate_confidences": ", ".join(f"{c.confidence:.3f}" for c in loc.candidates),

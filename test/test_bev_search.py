@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from cvsd_ros.bev_search import BevIndex, BevSettings, fft_size, structure_grid
-from test_relocalizer import crop_query, yaw_transform
+from test_relocalizer import live_poses, live_query, yaw_transform
 
 
 def test_structure_grid_marks_structure_ground_and_unknown():
@@ -33,15 +33,19 @@ def test_fft_size_is_the_next_size_with_factors_two_three_five():
 def test_score_image_counts_structure_hits_minus_ground_hits_at_every_heading():
     # The FFT correlation against the score written out: for the sensor in cell q at heading
     # yaw, the query's structure cells rotated by yaw and moved to q, each scoring the map
-    # image's value there (+1 structure, -1 ground, 0 unknown); best over headings.
+    # image's value there (+1 structure, -1 ground, 0 unknown), less free_weight for each of the
+    # query's ground cells that lands on map structure; best over headings.
     rng = np.random.default_rng(4)
-    settings = BevSettings(cell=2.0, radius=12.0, yaw_step_deg=30.0)
+    settings = BevSettings(cell=2.0, radius=12.0, yaw_step_deg=30.0, free_weight=0.5)
     ground = np.c_[rng.uniform(0, 60, (4000, 2)), rng.normal(0, 0.05, 4000)]
     posts = np.concatenate([np.c_[np.full((20, 2), xy) + rng.normal(0, 0.2, (20, 2)), np.linspace(0, 3, 20)]
                             for xy in rng.uniform(5, 55, (25, 2))])
     index = BevIndex(np.concatenate([ground, posts]), settings)
     query = np.concatenate([ground[:800] - [30, 30, 0], posts[:200] - [30, 30, 0]])
-    best, _ = index.score_image(query)
+    # On the centres of the 0.5 m columns the kernels are built from, so that summarising each
+    # column by its lowest and highest point moves nothing.
+    query[:, :2] = (np.floor(query[:, :2] / 0.5) + 0.5) * 0.5
+    best, _, _ = index.score_image(query)
     image = index.image.numpy()
     half = index.kernel_cells // 2
     near = query[np.hypot(query[:, 0], query[:, 1]) <= settings.radius]
@@ -54,11 +58,41 @@ def test_score_image_counts_structure_hits_minus_ground_hits_at_every_heading():
             for i, j, z in zip(np.floor(y / 2.0 + half + 0.5).astype(int), np.floor(x / 2.0 + half + 0.5).astype(int),
                                near[:, 2]):
                 cells.setdefault((i, j), []).append(z)
-            structure = [(i, j) for (i, j), zs in cells.items() if max(zs) - min(zs) > settings.min_span]
-            total = sum(image[row - half + i, col - half + j] for i, j in structure
-                        if 0 <= row - half + i < image.shape[0] and 0 <= col - half + j < image.shape[1])
+            total = 0.0
+            for (i, j), zs in cells.items():
+                r, k = row - half + i, col - half + j
+                if not (0 <= r < image.shape[0] and 0 <= k < image.shape[1]):
+                    continue
+                if max(zs) - min(zs) > settings.min_span:
+                    total += image[r, k]
+                elif image[r, k] > 0:
+                    total -= settings.free_weight
             expected = max(expected, total)
         assert float(best[row, col]) == pytest.approx(expected, abs=1e-3), (row, col)
+
+
+def test_narrow_scans_are_searched_at_the_finer_heading_step():
+    settings = BevSettings(yaw_step_deg=6.0, narrow_yaw_step_deg=3.0, narrow_azimuth_deg=180.0)
+    index = BevIndex(np.random.default_rng(0).uniform(0, 100, (2000, 3)), settings)
+    azimuth = np.radians(np.r_[np.linspace(-35, 35, 500), np.linspace(-180, 180, 500)])
+    cone = np.c_[10 * np.cos(azimuth[:500]), 10 * np.sin(azimuth[:500]), np.zeros(500)]
+    ring = np.c_[10 * np.cos(azimuth[500:]), 10 * np.sin(azimuth[500:]), np.zeros(500)]
+    assert len(index.headings(cone)) == 120 and len(index.headings(ring)) == 60
+
+
+def test_heading_scores_are_the_fft_scores_of_that_cell():
+    rng = np.random.default_rng(5)
+    posts = np.concatenate([np.c_[np.full((20, 2), xy) + rng.normal(0, 0.2, (20, 2)), np.linspace(0, 3, 20)]
+                            for xy in rng.uniform(5, 55, (25, 2))])
+    ground = np.c_[rng.uniform(0, 60, (4000, 2)), rng.normal(0, 0.05, 4000)]
+    index = BevIndex(np.concatenate([ground, posts]), BevSettings(cell=2.0, radius=12.0, yaw_step_deg=30.0))
+    query = np.concatenate([ground[:800] - [30, 30, 0], posts[:200] - [30, 30, 0]])
+    structure, free, yaws = index._kernels(query)
+    best, best_yaw, _ = index.score_image(query)
+    for row, col in [(30, 30), (21, 40)]:
+        per_heading = index.heading_scores(row, col, structure, free)
+        assert float(per_heading.max()) == pytest.approx(float(best[row, col]), abs=1e-3)
+        assert int(per_heading.argmax()) == int(best_yaw[row, col])
 
 
 def test_a_simulated_scan_is_placed_in_a_larger_town():
@@ -95,8 +129,11 @@ def test_a_real_kitti_scan_is_placed_against_another_real_scan(shared_data):
     assert math.hypot(found[0].x - truth[0, 3], found[0].y - truth[1, 3]) < 3.0
     heading = math.atan2(truth[1, 0], truth[0, 0])
     assert abs(math.remainder(found[0].yaw - heading, 2 * math.pi)) < math.radians(10.0)
-    # The other candidates are at least peak_separation away from the first.
-    assert all(math.hypot(c.x - found[0].x, c.y - found[0].y) >= 30.0 for c in found[1:])
+    # The other places are at least peak_separation away from the first (extra headings of a
+    # place share its position).
+    others = [c for c in found[1:] if (c.x, c.y) != (found[0].x, found[0].y)]
+    assert others and all(math.hypot(c.x - found[0].x, c.y - found[0].y) >= index.peak_separation for c in others)
+    assert index.peak_separation == 30.0
 
 
 def test_settings_are_validated():
@@ -133,16 +170,19 @@ def test_relocalizer_starts_the_fine_stage_at_places_and_at_the_odometry_predict
     relocalizer = Relocalizer(registrator, MapSettings(0.3, 50.0, 0.0, 200), min_confidence=0.9,
                               screen_keep=3, place_search=BevSettings(radius=30.0, peak_separation=15.0))
     relocalizer.load_map(np.vstack([town_a, town_b]))
-    T_map_odom = yaw_transform(96.0, 2.0, 0.0, 0.3)
-    odometry = [yaw_transform(0.0, 0.0, 1.8, 0.0), yaw_transform(1.5, 0.2, 1.8, 0.05)]
+    # A robot in town B (live VLP-16 scans, not the 32-beam mapper's), moving 1 m between scans.
+    T_map_odom = live_poses(1, seed=23, town_seed=4)[0]
+    T_map_odom[0, 3] += 100.0
+    odometry = [np.eye(4), yaw_transform(1.0, 0.0, 0.0, 0.05)]
     results = []
     for T_odom_base in odometry:
         T_true = T_map_odom @ T_odom_base
-        results.append(relocalizer.localize(QueryJob(crop_query(town_b, T_true), T_odom_base=T_odom_base)))
+        query = live_query(T_true, seed=len(results), town_seed=4, offset=(100.0, 0.0))
+        results.append(relocalizer.localize(QueryJob(query, T_odom_base=T_odom_base)))
         rte, rre = pose_errors(results[-1].T_map_base, T_true)
         assert results[-1].accepted and rte < 0.3 and rre < 1.0, (rte, rre, results[-1].confidence)
     assert [r.search.reason for r in results] == ["global", "tracking"]
-    assert results[1].submaps_searched == 1 and results[1].result.fine["fitness"] > 0.9
+    assert results[1].submaps_searched == 1 and results[1].result.verification.evidence.agreement > 0.8
     # A confident start settles the query: it is never described (FPFH) nor registered.
     for r in results:
         assert set(r.timings) == {"starts", "fine_starts"}, r.timings
@@ -150,7 +190,8 @@ def test_relocalizer_starts_the_fine_stage_at_places_and_at_the_odometry_predict
     assert "source" not in registrator.roles
     # A backend whose fine points come only with its descriptors (cvsd) is described once.
     CountingRegistrator.fine_source = lambda self, points: None
-    T_odom_base = yaw_transform(3.0, 0.4, 1.8, 0.1)
-    loc = relocalizer.localize(QueryJob(crop_query(town_b, T_map_odom @ T_odom_base), T_odom_base=T_odom_base))
+    T_odom_base = yaw_transform(2.0, 0.0, 0.0, 0.1)
+    query = live_query(T_map_odom @ T_odom_base, seed=7, town_seed=4, offset=(100.0, 0.0))
+    loc = relocalizer.localize(QueryJob(query, T_odom_base=T_odom_base))
     assert loc.accepted and pose_errors(loc.T_map_base, T_map_odom @ T_odom_base)[0] < 0.3
     assert registrator.roles.count("source") == 1

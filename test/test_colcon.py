@@ -147,11 +147,11 @@ def _pose_over_dds(command: list[str], env: dict[str, str], domain_id: int, pose
     from sensor_msgs.msg import PointCloud2
 
     from cvsd_ros.pointcloud2 import array_to_cloud
-    from test_relocalizer import crop_query, make_town_map, yaw_transform
+    from test_relocalizer import live_poses, live_query, make_town_map
 
     town = make_town_map()
-    T_true = yaw_transform(-2.0, 1.0, 1.8, -2.4)
-    query = array_to_cloud(crop_query(town, T_true), "velodyne", 7_000_000_000)
+    T_true = live_poses(1, seed=76)[0]
+    query = array_to_cloud(live_query(T_true), "velodyne", 7_000_000_000)
     process = subprocess.Popen(command, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                text=True, start_new_session=True)
     context = rclpy.Context()

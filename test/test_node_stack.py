@@ -30,12 +30,14 @@ from cvsd_ros import register_node as register_node_module
 from cvsd_ros.pointcloud2 import array_to_cloud
 from cvsd_ros.register_node import RegisterNodeError
 from test_register_node import FAST_PARAMS, Harness, build_node, diagnostic_values, pose_to_matrix
-from test_relocalizer import crop_query, make_town_map, pose_errors, yaw_transform
+from test_relocalizer import live_poses, live_query, make_town_map, pose_errors, yaw_transform
 
 DOMAIN_ID = 93 if os.environ.get("ROS_DOMAIN_ID", "73") == "73" else (int(os.environ["ROS_DOMAIN_ID"]) + 7) % 100
 # The sensor on the robot: 1.2 m ahead, 0.1 m left, 1.6 m up, yawed 10 deg (not the identity).
 T_BASE_SENSOR = yaw_transform(1.2, 0.1, 1.6, math.radians(10.0))
-T_WORLD_ODOM = yaw_transform(3.0, -2.0, 0.0, 0.8)  # where the odometry frame sits in the map
+# Where the odometry frame sits in the map: the sensor starts at a street pose the mapping
+# drive never visited (live scans are ray-cast there, so it must be on the street).
+T_WORLD_ODOM = live_poses(1, seed=31)[0] @ np.linalg.inv(T_BASE_SENSOR)
 
 
 def stack_params(*extra: Parameter) -> list[Parameter]:
@@ -121,7 +123,7 @@ def test_tf_tree_world_frame_and_map_to_odom(context, town, tf2_ros):
         query_stamp = clock.now()
         T_world_base = T_WORLD_ODOM @ odom_base_at(elapsed(query_stamp))
         T_world_sensor = T_world_base @ T_BASE_SENSOR
-        query = array_to_cloud(crop_query(town, T_world_sensor), "velodyne", query_stamp.nanoseconds)
+        query = array_to_cloud(live_query(T_world_sensor), "velodyne", query_stamp.nanoseconds)
         harness.query_pub.publish(query)
         assert harness.spin_until(lambda: bool(harness.poses), 90), diagnostic_values(node.diagnostic_status())
         pose = harness.poses[0]
@@ -160,7 +162,7 @@ def test_missing_sensor_transform_is_counted_and_publishes_nothing(context, town
     try:
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
-        node.on_query(array_to_cloud(crop_query(town, yaw_transform(1.0, 1.0, 1.8, 0.3)), "lidar_without_tf"))
+        node.on_query(array_to_cloud(live_query(live_poses(1, seed=33)[0]), "lidar_without_tf"))
         assert node.relocalizer.wait_idle(60)
         stats = node.relocalizer.stats()
         assert stats.frame_errors == 1 and stats.poses_accepted == 0
@@ -185,8 +187,8 @@ def test_static_extrinsic_gives_the_base_pose_and_tf_features_need_tf2(context, 
         assert node.extrinsic_source == "static"
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
-        T_map_base = yaw_transform(2.0, -1.0, 0.0, 1.3)
-        node.on_query(array_to_cloud(crop_query(town, T_map_base @ T_BASE_SENSOR), "velodyne"))
+        T_map_base = live_poses(1, seed=32)[0] @ np.linalg.inv(T_BASE_SENSOR)
+        node.on_query(array_to_cloud(live_query(T_map_base @ T_BASE_SENSOR), "velodyne"))
         assert node.relocalizer.wait_idle(60)
         assert len(recorded) == 1
         rte, rre = pose_errors(pose_to_matrix(recorded[0].pose), T_map_base)
@@ -229,8 +231,8 @@ def test_lifecycle_transitions_through_the_services(context, town, tmp_path):
         assert "inactive" in node.diagnostic_status().message
         assert transition(Transition.TRANSITION_ACTIVATE) and state() == State.PRIMARY_STATE_ACTIVE
         assert harness.spin_until(lambda: query_subscribers() == 1, 10)
-        T_true = yaw_transform(1.0, -2.0, 1.8, 0.6)
-        query = array_to_cloud(crop_query(town, T_true), "velodyne")
+        T_true = live_poses(1, seed=71)[0]
+        query = array_to_cloud(live_query(T_true), "velodyne")
         assert harness.spin_until(lambda: (harness.query_pub.publish(query), bool(harness.poses))[1], 60)
         rte, rre = pose_errors(pose_to_matrix(harness.poses[0].pose), T_true)
         assert rte < 0.3 and rre < 1.0
@@ -287,14 +289,20 @@ def test_odometry_topic_centres_the_search(context):
         assert node.relocalizer.wait_idle(60)
         submaps = len(node.relocalizer.map.submaps)
         assert submaps >= 2
-        T_map_odom = yaw_transform(95.0, 0.0, 0.0, 0.0)
+        T_map_odom = live_poses(1, seed=23, town_seed=4)[0]  # town B, on a street, base on the ground
+        T_map_odom[0, 3] += 100.0
+        T_map_odom[2, 3] = 0.0
         stamps = [5_000_000_000, 6_000_000_000]
-        poses_odom = [yaw_transform(0.0, 1.0, 0.0, 0.2), yaw_transform(3.0, 2.0, 0.0, 0.4)]
+        poses_odom = [yaw_transform(0.0, 0.0, 0.0, 0.0), yaw_transform(1.0, 0.2, 0.0, 0.05)]
         for stamp, T_odom_base in zip(stamps, poses_odom):
             node.on_odometry(odometry(T_odom_base, stamp))
         for stamp, T_odom_base in zip(stamps, poses_odom):
             T_map_base = T_map_odom @ T_odom_base
-            node.on_query(array_to_cloud(crop_query(town_b, T_map_base), "base_link", stamp))
+            # A live VLP-16 scan from 1.8 m above base_link, expressed in base_link.
+            scan = live_query(T_map_base @ yaw_transform(0.0, 0.0, 1.8, 0.0), seed=len(results), town_seed=4,
+                              offset=(100.0, 0.0))
+            scan[:, 2] += 1.8
+            node.on_query(array_to_cloud(scan, "base_link", stamp))
             assert node.relocalizer.wait_idle(60)
         assert [r.search.reason for r in results] == ["global", "tracking"]
         # The first search covers the whole map (the first confident place settles it); the
@@ -333,8 +341,8 @@ def test_sim_time_and_stale_scans(context, town):
         assert harness.spin_until(lambda: node.get_clock().now().nanoseconds == sim_now_ns, 10)
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
-        T_true = yaw_transform(-1.0, 1.5, 1.8, 2.0)
-        cloud = crop_query(town, T_true)
+        T_true = live_poses(1, seed=72)[0]
+        cloud = live_query(T_true)
         node.on_query(array_to_cloud(cloud, "velodyne", sim_now_ns - 10 * 1_000_000_000))
         node.on_query(array_to_cloud(cloud, "velodyne", sim_now_ns - 400_000_000))
         assert harness.spin_until(lambda: node.relocalizer.wait_idle(0.01) and
@@ -357,8 +365,8 @@ def test_latched_outputs_candidates_and_initialpose_out(context, town):
     try:
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
-        T_true = yaw_transform(0.5, -1.5, 1.8, -1.2)
-        node.on_query(array_to_cloud(crop_query(town, T_true), "velodyne", 42_000_000_000))
+        T_true = live_poses(1, seed=73)[0]
+        node.on_query(array_to_cloud(live_query(T_true), "velodyne", 42_000_000_000))
         assert harness.spin_until(lambda: bool(harness.poses) and bool(initialposes), 60)
         # A subscriber that comes late still gets the last fix (transient_local, depth 1).
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -396,8 +404,8 @@ def test_query_qos_auto_follows_the_publishers(context, town):
         assert harness.spin_until(lambda: node._query_reliability == "best_effort", 10)
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
-        T_true = yaw_transform(1.5, 0.5, 1.8, 0.4)
-        query = array_to_cloud(crop_query(town, T_true), "velodyne")
+        T_true = live_poses(1, seed=74)[0]
+        query = array_to_cloud(live_query(T_true), "velodyne")
         assert harness.spin_until(lambda: (best_effort.publish(query), bool(harness.poses))[1], 60)
         harness.node.destroy_publisher(best_effort)
         harness.node.create_publisher(PointCloud2, "/query_points", 5)  # reliable
@@ -425,10 +433,10 @@ def test_map_cache_hit_on_restart(context, town, tmp_path):
         assert stats.map_cache_hits == 1
         assert all(np.array_equal(a.numpy(), s.descriptors.features.numpy())
                    for a, s in zip(submaps, second.relocalizer.map.submaps))
-        T_true = yaw_transform(-2.0, -1.0, 1.8, 2.5)
+        T_true = live_poses(1, seed=75)[0]
         results = []
         second.relocalizer.on_localization = results.append
-        second.on_query(array_to_cloud(crop_query(town, T_true), "velodyne"))
+        second.on_query(array_to_cloud(live_query(T_true), "velodyne"))
         assert second.relocalizer.wait_idle(60)
         rte, rre = pose_errors(results[0].T_map_base, T_true)
         assert results[0].accepted and rte < 0.3 and rre < 1.0

@@ -48,7 +48,7 @@ from cvsd_ros.register_node import (
     RegisterNodeError,
     recipe_defaults,
 )
-from test_relocalizer import FAST_RECIPE, crop_query, make_town_map, pose_errors, yaw_transform
+from test_relocalizer import FAST_RECIPE, live_poses, live_query, make_town_map, pose_errors, yaw_transform
 
 REPO = Path(__file__).resolve().parents[1]
 # Own DDS domain per test process (0..101 are safe on Linux; 73 is conftest's shared default).
@@ -213,9 +213,9 @@ def test_in_process_query_gives_the_known_pose(context, town, tmp_path):
     recorder = Recorder(node)
     try:
         assert node.relocalizer.wait_idle(60) and node.relocalizer.map is not None
-        T_true = yaw_transform(2.0, -3.0, 1.8, 1.1)
+        T_true = live_poses(1, seed=41)[0]
         stamp_ns = 1_700_000_000_123_456_789
-        node.on_query(array_to_cloud(crop_query(town, T_true), "velodyne", stamp_ns))
+        node.on_query(array_to_cloud(live_query(T_true), "velodyne", stamp_ns))
         assert node.relocalizer.wait_idle(60)
         assert len(recorder.poses) == 1 and len(recorder.poses_cov) == 1 and len(recorder.confidences) == 1
         pose = recorder.poses[0]
@@ -242,9 +242,8 @@ def test_low_confidence_publishes_no_pose_and_warns(context, town):
     try:
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
-        # A scan of a different town: nothing in this map matches it.
-        other = make_town_map(seed=8)
-        node.on_query(array_to_cloud(crop_query(other, yaw_transform(0, 0, 1.8, 0.5)), "velodyne"))
+        # A live scan of a different town: nothing in this map matches it.
+        node.on_query(array_to_cloud(live_query(live_poses(1, seed=8, town_seed=8)[0], town_seed=8), "velodyne"))
         assert node.relocalizer.wait_idle(60)
         assert recorder.poses == [] and recorder.poses_cov == []
         assert len(recorder.confidences) == 1 and recorder.confidences[0] < 0.9
@@ -261,8 +260,8 @@ def test_on_demand_relocalize_and_initialpose(context, town):
     try:
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
-        T_true = yaw_transform(-1.0, 2.0, 1.8, -0.4)
-        cloud = array_to_cloud(crop_query(town, T_true), "velodyne")
+        T_true = live_poses(1, seed=42)[0]
+        cloud = array_to_cloud(live_query(T_true), "velodyne")
         node.on_query(cloud)
         assert node.relocalizer.wait_idle(60) and recorder.confidences == []  # not requested
 
@@ -273,12 +272,12 @@ def test_on_demand_relocalize_and_initialpose(context, town):
         assert not node.relocalizer.policy.anchored  # wrong frame: rejected, counted
         assert node.relocalizer.stats().bad_messages == 1
         hint.header.frame_id = "map"
-        hint.pose.pose.position.x, hint.pose.pose.position.y = -1.0, 2.0
+        hint.pose.pose.position.x, hint.pose.pose.position.y = T_true[0, 3] + 1.0, T_true[1, 3] - 2.0
         hint.pose.covariance[0] = hint.pose.covariance[7] = 400.0  # sigma 20 m -> 60 m radius
         node.on_initialpose(hint)
         region = node.relocalizer.policy.region(None)
         assert region.reason == "hint" and region.radius == pytest.approx(60.0)
-        assert region.centre_xy == pytest.approx((-1.0, 2.0))
+        assert region.centre_xy == pytest.approx((T_true[0, 3] + 1.0, T_true[1, 3] - 2.0))
 
         # ~/relocalize answers with the outcome of the next registration, so it runs in a thread
         # here (the node's executor gives it its own callback group).
@@ -443,8 +442,8 @@ def test_malformed_clouds_are_counted_and_never_crash_the_node(context, town):
         node.relocalizer.start()
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
-        T_true = yaw_transform(0.5, 0.5, 1.8, 2.9)
-        node.on_query(array_to_cloud(crop_query(town, T_true), "velodyne"))
+        T_true = live_poses(1, seed=43)[0]
+        node.on_query(array_to_cloud(live_query(T_true), "velodyne"))
         assert node.relocalizer.wait_idle(60)
         assert len(recorder.poses) == 1
         rte, rre = pose_errors(pose_to_matrix(recorder.poses[0].pose), T_true)
@@ -505,8 +504,8 @@ def test_dds_round_trip_in_process(context, town):
         harness.map_pub.publish(array_to_cloud(town, "map"))
         assert harness.spin_until(lambda: node.relocalizer.map is not None, 60), "map never arrived"
         assert harness.spin_until(lambda: harness.last_status("waiting_for_query") is not None, 10)
-        T_true = yaw_transform(1.5, -1.0, 1.8, 0.9)
-        query = array_to_cloud(crop_query(town, T_true), "velodyne", 42_000_000_000)
+        T_true = live_poses(1, seed=44)[0]
+        query = array_to_cloud(live_query(T_true), "velodyne", 42_000_000_000)
         # Best-effort subscription: repeat until the node has it (discovery may lag a moment).
         assert harness.spin_until(lambda: (harness.query_pub.publish(query), bool(harness.poses))[1], 60)
         pose = harness.poses[0]
@@ -566,8 +565,8 @@ def test_dds_round_trip_with_the_node_process(context, town, tmp_path):
         harness.map_pub.publish(array_to_cloud(town, "map"))
         assert harness.spin_until(lambda: harness.last_status("waiting_for_query") is not None, 120), \
             "the node never reported a ready map"
-        T_true = yaw_transform(-2.0, 1.0, 1.8, -2.4)
-        query = array_to_cloud(crop_query(town, T_true), "velodyne", 7_000_000_000)
+        T_true = live_poses(1, seed=45)[0]
+        query = array_to_cloud(live_query(T_true), "velodyne", 7_000_000_000)
         assert harness.spin_until(lambda: (harness.query_pub.publish(query), bool(harness.poses))[1], 60)
         rte, rre = pose_errors(pose_to_matrix(harness.poses[0].pose), T_true)
         assert rte < 0.3 and rre < 1.0, (rte, rre)
@@ -602,7 +601,7 @@ def test_cvsd_backend_is_selectable(context, town, tmp_path):
         assert node.relocalizer.registrator.config.backend == "cvsd"
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(120) and node.relocalizer.map is not None
-        node.on_query(array_to_cloud(crop_query(town, yaw_transform(2.0, -3.0, 1.8, 1.1)), "velodyne"))
+        node.on_query(array_to_cloud(live_query(live_poses(1, seed=60)[0]), "velodyne"))
         assert node.relocalizer.wait_idle(120)
         assert len(recorder.confidences) == 1 and 0.0 <= recorder.confidences[0] <= 1.0
     finally:

@@ -627,3 +627,32 @@ def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town)
         relocalizer.stop()
     assert len(maps) == 1 and relocalizer.map is maps[0] and relocalizer.map is not map_a
     assert not relocalizer.stats().map_describing
+
+
+def test_the_search_keeps_to_its_time_budget(town):
+    """Registrations that take 0.6 s each against a map of many tiles, for a scan of another town
+    (nothing settles it): with max_seconds 1.0 a registration starts only while its expected
+    cost (this query's measured seconds per map point) still fits, so the answer comes within
+    the budget and one registration, not after every tile."""
+    from cvsd_ros.relocalizer import SearchBudget
+
+    class SlowRegistrator(CountingRegistrator):
+        calls = 0
+
+        def register(self, source, target, **kwargs):
+            SlowRegistrator.calls += 1
+            time.sleep(0.6)
+            return super().register(source, target, **kwargs)
+
+    settings = MapSettings(voxel_size=0.3, submap_size=15.0, submap_overlap=5.0, min_submap_points=200)
+    relocalizer = Relocalizer(SlowRegistrator(PRODUCT_RECIPE), settings, min_confidence=0.9,
+                              budget=SearchBudget(max_seconds=1.0))
+    prepared = relocalizer.load_map(town)
+    assert len(prepared.submaps) >= 6
+    query = live_query(live_poses(1, seed=22, town_seed=8)[0], town_seed=8)
+    loc = relocalizer.localize(query)
+    assert not loc.accepted
+    assert 1 <= SlowRegistrator.calls <= 2 < len(prepared.submaps)
+    assert loc.registration_seconds < 1.0 + 0.6 + 0.5
+    with pytest.raises(ValueError, match="max_seconds"):
+        SearchBudget(max_seconds=0.0)

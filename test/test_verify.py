@@ -163,7 +163,7 @@ def test_confidence_is_the_logistic_of_the_weighted_features():
     room = box_room()
     evidence = verify_pose(room[::3] - [0, 0, 1.5], FineTarget(room, CFG.fine), translation(0, 0, 1.5), CFG.verify)
     x = np.array([evidence.agreement, evidence.structure_agreement, evidence.contradiction,
-                  evidence.contradicted_cell_share, math.log1p(evidence.constraint)])
+                  evidence.contradicted_cell_share, math.log1p(min(evidence.constraint, 50.0))])
     z = weights.bias + sum(getattr(weights, name) * v for name, v in zip(FEATURES, x))
     expected = 1 / (1 + math.exp(-z)) * (1 - math.exp(-evidence.constraint / CFG.verify.degenerate_constraint))
     assert confidence(evidence, CFG.verify) == pytest.approx(expected)

@@ -57,6 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     if result.fine:  # a recipe with the fine stage (e.g. config/relocalization.yaml)
         print(f"fine stage: fitness {result.fine['fitness']:.3f} (LGR pose {result.fine['start_fitness']:.3f}), "
               f"rmse {result.fine['rmse']:.3f} m, {'ICP pose kept' if result.fine['accepted'] else 'LGR pose kept'}")
+    if result.verification is not None:  # a recipe with pose verification (config/relocalization.yaml)
+        e = result.verification.evidence
+        print(f"verification: agreement {e.agreement:.2f} (structure {e.structure_agreement:.2f}), seen through "
+              f"{e.contradiction:.2f} ({e.contradicted_cell_share:.0%} of {e.contradiction_cells} directions), "
+              f"weakest constraint {e.constraint:.1f}"
+              + (f"; against it: {'; '.join(result.verification.reasons)}" if result.verification.reasons else ""))
     print("timings [s]: " + ", ".join(f"{k} {v:.3f}" for k, v in result.timings.items()))
     return 0
 

@@ -32,7 +32,7 @@ import numpy as np
 from cvsd_model.io import read_points
 
 __all__ = ["KeyframeSequence", "RelocalizationCase", "relocalization_cases", "map_from_keyframes",
-           "SPLITS"]
+           "level_base", "SPLITS"]
 
 #: How the map's keyframes are chosen: "time" = the first `map_share` of the recording (queries
 #: from later: revisits after a loop), "interleave" = every `stride`-th keyframe (queries are the
@@ -165,5 +165,19 @@ def relocalization_cases(sequence: KeyframeSequence, *, split: str = "time", map
     return map_points, cases, frames
 
 
-def heading_deg(T: np.ndarray) -> float:
-    return math.degrees(math.atan2(T[1, 0], T[0, 0]))
+def level_base(T_world_sensor: np.ndarray, rng: np.random.Generator | None = None,
+               noise_deg: float = 0.5) -> np.ndarray:
+    """T_base_sensor of a level base frame at the sensor with the sensor's heading: the sensor's
+    roll and pitch in the world (plus `noise_deg` of Gaussian noise about x and y), no
+    translation, no yaw. What an IMU tells a handheld or tilted sensor (gravity), and all the
+    relocalization benchmark gives a query of its reference: never its position or heading."""
+    R = np.asarray(T_world_sensor, dtype=np.float64)[:3, :3]
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    c, s = math.cos(-yaw), math.sin(-yaw)
+    level = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+    ax, ay = np.radians(rng.normal(0.0, noise_deg, 2)) if rng is not None and noise_deg > 0 else (0.0, 0.0)
+    Rx = np.array([[1, 0, 0], [0, math.cos(ax), -math.sin(ax)], [0, math.sin(ax), math.cos(ax)]])
+    Ry = np.array([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
+    T = np.eye(4)
+    T[:3, :3] = Rx @ Ry @ level
+    return T

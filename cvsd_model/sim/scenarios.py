@@ -23,7 +23,8 @@ import numpy as np
 from .scenes import Scene, make_urban_scene, voxel_downsample_with_intensity
 from .sensors import make_map, simulate_scan
 
-__all__ = ["street_drive", "unvisited_poses", "overlap_label", "LiveQuery", "TownScenario", "yaw_pose"]
+__all__ = ["street_drive", "unvisited_poses", "overlap_label", "LiveQuery", "TownScenario", "yaw_pose",
+           "with_copy"]
 
 
 def yaw_pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
@@ -32,6 +33,19 @@ def yaw_pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
     T[:3, 3] = [x, y, z]
     return T
+
+
+def with_copy(scene: Scene, offset: tuple[float, float]) -> Scene:
+    """The scene and an identical copy of it moved by `offset` (x, y): two places no scan can
+    tell apart (the copy's streets are added too)."""
+    shift = np.array([offset[0], offset[1], 0.0], dtype=np.float32)
+    streets = np.asarray(scene.street_segments, dtype=np.float64)
+    moved = streets + np.array([offset[0], offset[1], offset[0], offset[1]])
+    return Scene(np.concatenate([scene.vertices, scene.vertices + shift]),
+                 np.concatenate([scene.triangles, scene.triangles + len(scene.vertices)]),
+                 np.concatenate([scene.triangle_reflectivity, scene.triangle_reflectivity]),
+                 np.concatenate([scene.triangle_label, scene.triangle_label]),
+                 np.concatenate([streets, moved]).reshape(-1, 4), scene.lane_half_width_m)
 
 
 def street_drive(scene: Scene, spacing_m: float, lateral_m: float = 1.5, height_m: float = 1.8) -> np.ndarray:
