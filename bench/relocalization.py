@@ -248,6 +248,62 @@ def _sensor_kind(name: str) -> str:
     return "ouster" if name in ("KAIST03", "Riverside02") else "livox_avia"
 
 
+# ----------------------------------------------------------------------------- place search settings
+
+
+#: BEV settings compared by --bev-ranks (each replaces BevSettings() defaults).
+BEV_VARIANTS = {
+    "before issue 19 (40 m radius, 6 deg, no free term, min_span 1, 30 m apart)":
+        dict(radius=40.0, narrow_yaw_step_deg=6.0, free_weight=0.0, min_span=1.0, narrow_peak_separation=30.0,
+             headings_per_place=1),
+    "80 m radius": dict(narrow_yaw_step_deg=6.0, free_weight=0.0, min_span=1.0, narrow_peak_separation=30.0),
+    "+ free term 0.5": dict(narrow_yaw_step_deg=6.0, min_span=1.0, narrow_peak_separation=30.0),
+    "+ narrow scans every 3 deg": dict(min_span=1.0, narrow_peak_separation=30.0),
+    "+ min_span 0.5, narrow places 10 m apart (the defaults)": dict(),
+    "free term 1.0": dict(free_weight=1.0),
+}
+
+
+def bev_ranks(cache_dir: Path, per_kind: int) -> list[dict]:
+    """Where the BEV search ranks the right (place, heading) (within 4 m and 10 deg) for live
+    queries of each kind on the calibration town, for each of BEV_VARIANTS."""
+    from cvsd_ros.bev_search import BevIndex, BevSettings
+
+    town = _cached_town(SIM["calibration"][0], cache_dir)
+    queries = {kind: [q for q in town.live_queries(kind, per_kind, seed=SIM["calibration"][0] * 100 + 3)
+                      if q.label != "negative"] for kind in SIM_KINDS}
+    out = []
+    for name, changes in BEV_VARIANTS.items():
+        index = BevIndex(town.map_points, BevSettings(**changes))
+        for kind, group in queries.items():
+            ranks = []
+            for q in group:
+                T = q.T_map_sensor
+                heading = math.atan2(T[1, 0], T[0, 0])
+                ranks.append(next((k + 1 for k, p in enumerate(index.locate(q.points))
+                                   if math.hypot(p.x - T[0, 3], p.y - T[1, 3]) < 4.0
+                                   and abs(math.remainder(p.yaw - heading, 2 * math.pi)) < math.radians(10.0)), 0))
+            r = np.array(ranks)
+            out.append({"variant": name, "kind": kind, "queries": len(r), "first": int((r == 1).sum()),
+                        "found": int((r > 0).sum())})
+            print(out[-1], flush=True)
+    return out
+
+
+def bev_markdown(rows: list[dict], record: dict) -> str:
+    kinds = list(dict.fromkeys(r["kind"] for r in rows))
+    lines = [f"Command: `{record['command']}` at commit {record['commit']}{' (with uncommitted changes)' if record.get('dirty') else ''},"
+             f" {record['date']}. The calibration town (seed 7), live queries that see the map (overlap >= 0.1); a"
+             " query counts as found when one of the 16 (place, heading) pairs is within 4 m and 10 deg of its pose"
+             " (first / found of queries).", "",
+             "| BEV settings | " + " | ".join(kinds) + " |", "|---|" + "---:|" * len(kinds)]
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        cells = [next(f"{r['first']} / {r['found']} of {r['queries']}" for r in rows
+                      if r["variant"] == variant and r["kind"] == k) for k in kinds]
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # ----------------------------------------------------------------------------- calibration
 
 
@@ -380,7 +436,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "benchmarks.md")
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--from-json", type=Path)
+    parser.add_argument("--bev-ranks", action="store_true",
+                        help="compare the BEV place-search settings (BEV_VARIANTS) on the calibration town")
     args = parser.parse_args(argv)
+    if args.bev_ranks:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        record = run_record(".venv/bin/python bench/relocalization.py " + " ".join(sys.argv[1:] if argv is None else argv), REPO)
+        text = bev_markdown(bev_ranks(args.cache_dir, args.sim_per_kind), record)
+        print(text)
+        if not args.no_write:
+            write_markdown_section(args.out, "relocalization-bev", "Relocalization: place search settings", text)
+        return 0
     if args.from_json:
         report = json.loads(args.from_json.read_text())
     else:

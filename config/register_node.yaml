@@ -39,7 +39,8 @@ register_node:
     max_scan_age: 2.0         # [s] drop queries older than this (node clock - stamp; 0 never drops); use_sim_time with bags
     # --- registration ---
     recipe_file: relocalization.yaml   # product recipe (sparse query vs dense map, fine stage); "" = the paper's recipe
-    min_confidence: 0.9       # below this no pose is published (relocalization.yaml: fine-stage fitness >= 0.69 and >= 3 LGR inliers)
+    min_confidence: 0.9       # below this no pose is published; relocalization.yaml: P(pose right) from its pose
+                              # verification, calibrated so that 0.9 accepts at most 1 wrong pose in 100 (docs/benchmarks.md)
     mode: continuous          # continuous: register every query (newest wins) | on_demand: only after ~/relocalize
     relocalize_timeout: 30.0  # [s] ~/relocalize waits this long for the outcome of the next registration
     # --- map ---

@@ -56,7 +56,8 @@ lgr:
 fine:
   # Point-to-plane ICP of the query's voxel points against the map's (small_gicp), then fitness =
   # share of query points within 0.5 m of the map. Selection cases: right poses 0.90-0.97 after
-  # ICP, wrong ones 0.20-0.25, unrelated scans (negatives) 0.04-0.23.
+  # ICP, wrong ones 0.20-0.25, unrelated scans (negatives) 0.04-0.23. With verify (below) the
+  # fitness factor is not the confidence any more: the verification's P(right) is.
   enabled: true
   method: PLANE_ICP
   max_correspondence_distance: 1.0
@@ -76,12 +77,18 @@ verify:
   # Pose verification (cvsd_model/verify.py): the confidence is P(pose right) from agreement in
   # the space the map observed, visibility contradictions and the ICP information's weakest
   # direction, whatever the two sensors; the relocalizer compares the best distinct poses
-  # (ambiguity). Weights: placeholder until calibrated.
+  # (ambiguity). The weights are the logistic model fitted by
+  #   .venv/bin/python bench/relocalization.py --split calibration --calibrate --sequences DIR
+  # on the calibration split only (simulated town seed 7, HKU_1, HKU_2, KAIST03: every pose the
+  # search verified, labelled right within 1 m / 2 deg; the run and its record:
+  # bench/results/relocalization_calibration.json, docs/benchmarks.md "Relocalization with live
+  # scans (calibration split)"). The fitted bias needed no lowering for "at most 1 wrong pose in
+  # 100 at 0.9" there; the report split (docs/benchmarks.md) says how it holds on other data.
   enabled: true
   weights:
-    bias: -6.6622
-    agreement: 0.1369
-    structure_agreement: 6.8826
-    contradiction: -8.4086
-    contradicted_cell_share: -2.1565
-    log_constraint: 1.1003
+    bias: -6.5642
+    agreement: 0.2197
+    structure_agreement: 6.7641
+    contradiction: -8.48
+    contradicted_cell_share: -2.1677
+    log_constraint: 1.0844
