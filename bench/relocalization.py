@@ -113,8 +113,8 @@ def run_query(reloc, points: np.ndarray, T_true: np.ndarray | None, T_base_senso
     for c in loc.candidates:
         if c.verification is None:
             continue
-        entry = {"features": [float(v) for v in features(c.verification.evidence)], "refined": c.refined,
-                 "p": float(c.verification.confidence)}
+        entry = {"features": [round(float(v), 4) for v in features(c.verification.evidence)], "refined": c.refined,
+                 "p": round(float(c.verification.confidence), 5)}
         if T_true_base is not None:
             rte, rre = registration_errors(c.T_map_base, T_true_base)
             entry["right"] = bool(rte <= RIGHT[0] and rre <= RIGHT[1])
@@ -481,7 +481,7 @@ def main(argv: list[str] | None = None) -> int:
         path = args.json or REPO / "bench" / "results" / f"relocalization_{args.split}.json"
         if args.json or not args.no_write:
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(report, indent=1) + "\n")
+            path.write_text(json.dumps(report, separators=(",", ":")) + "\n")   # compact: ~3k candidate rows
     text = markdown(report)
     print(text)
     if not args.no_write:

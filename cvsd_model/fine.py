@@ -18,7 +18,7 @@ Frames: ``T`` is always T_target_source; points are (N, 3) float64 in their own 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -116,21 +116,26 @@ def fitness(source: np.ndarray, target: FineTarget, T: np.ndarray, inlier_distan
     distance [m]); (0, inf) for an empty source."""
     if source.shape[0] == 0:
         return 0.0, float("inf")
-    moved = source @ T[:3, :3].T + T[:3, 3]
-    _, sq = target.tree.batch_nearest_neighbor_search(np.ascontiguousarray(moved), num_threads=num_threads)
-    sq = np.asarray(sq, dtype=np.float64)
-    inlier = sq < inlier_distance ** 2
+    return _fitness_of(_distances(source, target, T, num_threads), inlier_distance)
+
+
+def _fitness_of(distances: np.ndarray, inlier_distance: float) -> tuple[float, float]:
+    inlier = distances < inlier_distance
     if not inlier.any():
         return 0.0, float("inf")
-    return float(inlier.mean()), float(np.sqrt(sq[inlier].mean()))
+    return float(inlier.mean()), float(np.sqrt((distances[inlier] ** 2).mean()))
 
 
-def fine_align(source_points: np.ndarray, target: FineTarget, T0: np.ndarray, cfg) -> FineResult:
+def fine_align(source_points: np.ndarray, target: FineTarget, T0: np.ndarray, cfg,
+               reach: float | None = None) -> FineResult:
     """ICP (cfg.method) of `source_points` against `target` from T0; keeps T0 unless the result
-    explains at least as many source points (fitness) as T0 does."""
+    explains at least as many source points (fitness) as T0 does. `reach` [m] > the recipe's
+    max_correspondence_distance: a first ICP pass with that correspondence distance (a start that
+    may be metres off), then the recipe's."""
     src = np.ascontiguousarray(np.asarray(source_points, dtype=np.float64)[:, :3])
     T0 = np.asarray(T0, dtype=np.float64)
-    start_fit, start_rmse = fitness(src, target, T0, cfg.inlier_distance, cfg.num_threads)
+    distances = _distances(src, target, T0, cfg.num_threads)
+    start_fit, start_rmse = _fitness_of(distances, cfg.inlier_distance)
     if start_fit < MIN_START_FITNESS:
         # Nothing to pull the cloud in by: ICP cannot converge from here, and its nearest-
         # neighbour searches for points far from every target point are the slowest there are
@@ -141,8 +146,14 @@ def fine_align(source_points: np.ndarray, target: FineTarget, T0: np.ndarray, cf
     # from a wrong start their neighbour searches, far from every target point, are the slowest
     # there are (2.5 s of a 2.8 s registration measured on a 25k-point VLP-16 scan at the edge of
     # a map). The fitness is still that of every source point.
-    near = _distances(src, target, T0, cfg.num_threads) < NEAR_FACTOR * cfg.max_correspondence_distance
-    T, iterations, H = _icp(src[near], target, T0, cfg, cfg.max_iterations)
+    T, iterations = T0, 0
+    if reach is not None and reach > cfg.max_correspondence_distance:
+        wide = replace(cfg, max_correspondence_distance=reach)
+        T, iterations, _ = _icp(src[distances < NEAR_FACTOR * reach], target, T, wide, cfg.max_iterations)
+        distances = _distances(src, target, T, cfg.num_threads)
+    near = distances < NEAR_FACTOR * cfg.max_correspondence_distance
+    T, more, H = _icp(src[near], target, T, cfg, cfg.max_iterations)
+    iterations += more
     fit, rmse = fitness(src, target, T, cfg.inlier_distance, cfg.num_threads)
     if np.isfinite(T).all() and fit >= start_fit:
         return FineResult(T, fit, rmse, start_fit, True, iterations, H)

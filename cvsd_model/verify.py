@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["FEATURES", "PoseEvidence", "Verification", "QueryRays", "verify_pose", "features",
-           "confidence", "determined", "exclusive_confidence", "distinct", "information_covariance",
+           "confidence", "determined", "exclusive_confidence", "distinct", "distinct_matrix", "information_covariance",
            "structure_mask"]
 
 #: The confidence model's inputs, in the order of `features` (and of config verify.weights).
@@ -298,6 +298,19 @@ def distinct(T_a: np.ndarray, T_b: np.ndarray, translation: float, rotation_deg:
     dt = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
     cos = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
     return dt > translation or math.degrees(math.acos(min(1.0, max(-1.0, cos)))) > rotation_deg
+
+
+def distinct_matrix(poses, translation: float, rotation_deg: float) -> np.ndarray:
+    """(n, n) bool: `distinct` for every pair of the poses (False on the diagonal)."""
+    T = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    if len(T) == 0:
+        return np.zeros((0, 0), dtype=bool)
+    dt = np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=2)
+    cos = (np.einsum("aji,bji->ab", T[:, :3, :3], T[:, :3, :3]) - 1.0) / 2.0
+    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    out = (dt > translation) | (angle > rotation_deg)
+    np.fill_diagonal(out, False)
+    return out
 
 
 def exclusive_confidence(probability: float, alternatives) -> float:

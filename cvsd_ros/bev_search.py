@@ -168,9 +168,14 @@ def _column_extremes(xyz: torch.Tensor, cell: float) -> torch.Tensor:
     if xyz.shape[0] == 0:
         return xyz
     ij = torch.floor(xyz[:, :2] / cell).long()
-    columns, inverse = torch.unique(ij, dim=0, return_inverse=True)
-    zmax = torch.full((len(columns),), -math.inf, dtype=xyz.dtype).scatter_reduce(0, inverse, xyz[:, 2], "amax")
-    zmin = torch.full((len(columns),), math.inf, dtype=xyz.dtype).scatter_reduce(0, inverse, xyz[:, 2], "amin")
+    ij -= ij.min(dim=0).values
+    width = int(ij[:, 1].max()) + 1
+    # One integer key per column (a 1-D unique is an order of magnitude faster than unique(dim=0)).
+    keys, inverse = torch.unique(ij[:, 0] * width + ij[:, 1], return_inverse=True)
+    zmax = torch.full((len(keys),), -math.inf, dtype=xyz.dtype).scatter_reduce(0, inverse, xyz[:, 2], "amax")
+    zmin = torch.full((len(keys),), math.inf, dtype=xyz.dtype).scatter_reduce(0, inverse, xyz[:, 2], "amin")
+    lowest = torch.floor(xyz[:, :2] / cell).long().min(dim=0).values
+    columns = torch.stack([keys // width, keys % width], dim=1) + lowest
     centre = (columns.to(xyz.dtype) + 0.5) * cell
     return torch.cat([torch.cat([centre, zmin[:, None]], 1), torch.cat([centre, zmax[:, None]], 1)])
 

@@ -12,13 +12,22 @@ that tests can drive it directly:
 - **Search** (`cvsd_ros.tracking`, `SubmapMap.select`): where the next query is searched: the
   whole map, or after a fix / an ``initialpose`` hint the submaps near the pose odometry
   predicts, widening after failures (the rule is in cvsd_ros.tracking's docstring).
-- **Registration** (`Relocalizer.localize`): the query is described once; with more submaps in
-  the search region than ``screen_keep``, all are screened cheaply by descriptor agreement
-  (cvsd_ros.map_search) and only the best few are registered (RANSAC + LGR). The confident
-  result that agrees with the prediction wins, then the most confident; every registered
-  submap's result is kept as a ranked candidate. Poses are reported for the base frame
-  (``T_map_sensor * T_base_sensor^-1``) and, with odometry, as ``map -> odom``.
-- **Covariance** (`pose_covariance`, `covariance_at_base`): see their docstrings.
+- **Registration** (`Relocalizer.localize`): start poses first (odometry's prediction, or the
+  BEV place search's (place, heading) pairs, levelled by T_base_sensor): with the recipe's pose
+  verification (cvsd_model.verify) every start gets a quick fine stage and check on
+  `SearchBudget.quick_points` of the query's points against the whole map, the `refine` best
+  distinct ones a full one; each candidate's confidence is its P(right) given the distinct
+  others (cvsd_model.verify.exclusive_confidence: twin places leave neither confident). Only
+  when no start is confident is the query described and registered against the places'
+  submaps (or, with more submaps in the region than ``screen_keep``, those the descriptor
+  screen of cvsd_ros.map_search picks), each registration verified against the whole map, and
+  only while it is expected to end within `SearchBudget.max_seconds`. The confident result
+  that agrees with the prediction wins, then the most confident; every pose tried is kept as a
+  ranked candidate. Poses are reported for the base frame (``T_map_sensor * T_base_sensor^-1``)
+  and, with odometry, as ``map -> odom``.
+- **Covariance** (`pose_covariance`, `covariance_at_base`; verified poses: the point-to-plane
+  information of cvsd_model.verify.information_covariance, so an unconstrained direction gets a
+  large variance): see their docstrings.
 - **Workers** (`Relocalizer.start`/`submit_query`/`submit_map`): one thread registers queries,
   another prepares maps, so a new map is described in the background while the current one
   keeps serving. Queries go into a slot of size one: a new query replaces the waiting one
@@ -42,7 +51,7 @@ import torch
 from cvsd_model import sampling
 
 from cvsd_model.registration import Registrator, RegistrationResult
-from cvsd_model.verify import distinct, exclusive_confidence, information_covariance
+from cvsd_model.verify import distinct, distinct_matrix, exclusive_confidence, information_covariance
 from cvsd_ros.tracking import Hint, SearchPolicy, SearchRegion, SearchSettings, se3_inverse
 
 __all__ = [
@@ -390,6 +399,8 @@ class SearchBudget:
 
     quick_points: query points of the quick fine stage and check at every start (all places of
                   the BEV search are compared, not the first confident one: ambiguity).
+    quick_reach:  [m] the quick fine stage first runs with this correspondence distance, then with
+                  the recipe's (a start from the place search is off by up to a 2 m cell).
     refine:       the best quick starts, distinct poses, refined (up to fine_points of the query's
                   fine points: more add time, not accuracy) and verified fully.
     max_seconds:  [s] a registration (the fallback after the starts) begins only when it is
@@ -398,6 +409,7 @@ class SearchBudget:
     """
 
     quick_points: int = 1000
+    quick_reach: float = 3.0
     refine: int = 2
     fine_points: int = 8000
     max_seconds: float = 2.0
@@ -830,7 +842,9 @@ class Relocalizer:
         cfg = self.registrator.config.fine
         current, target = prepared
         src = source.detach().cpu().double().numpy()
-        fine = fine_align(src, target, T_map_sensor0, cfg)
+        # A place of the BEV search is off by up to a cell (2 m) and half a heading step, metres
+        # at the scan's far end: the quick stage's first pass reaches further.
+        fine = fine_align(src, target, T_map_sensor0, cfg, reach=None if refined else self.budget.quick_reach)
         fine_info = {"fitness": fine.fitness, "rmse": fine.rmse, "start_fitness": fine.start_fitness,
                      "accepted": float(fine.accepted)}
         T_map_sensor = np.asarray(fine.transform, dtype=np.float64)
@@ -894,15 +908,14 @@ class Relocalizer:
         if cfg.enabled:
             verified = sorted((c for c in candidates if c[0].verification is not None),
                               key=lambda c: c[0].verification.confidence, reverse=True)
-            for c in verified:
+            apart = distinct_matrix([c[3] for c in verified], cfg.distinct_translation, cfg.distinct_rotation_deg)
+            for i, c in enumerate(verified):
                 # One alternative per distinct pose: the most likely candidate of each cluster.
-                alternatives: list = []
-                for o in verified:
-                    if o is c or not distinct(o[3], c[3], cfg.distinct_translation, cfg.distinct_rotation_deg):
-                        continue
-                    if all(distinct(o[3], a[3], cfg.distinct_translation, cfg.distinct_rotation_deg) for a in alternatives):
-                        alternatives.append(o)
-                p_alt = [a[0].verification.confidence for a in alternatives]
+                alternatives: list[int] = []
+                for j in np.flatnonzero(apart[i]):
+                    if all(apart[j, a] for a in alternatives):
+                        alternatives.append(int(j))
+                p_alt = [verified[a][0].verification.confidence for a in alternatives]
                 c[0].ambiguity = max(p_alt, default=0.0)
                 c[0].confidence = exclusive_confidence(c[0].verification.confidence, p_alt)
         return sorted(candidates, key=lambda c: (c[0].confidence >= threshold and c[0].agrees, c[0].confidence,

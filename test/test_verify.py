@@ -11,7 +11,7 @@ import pytest
 from cvsd_model.config import load_config
 from cvsd_model.eval.calibration import fit_weights, precision_at, predict, shift_for_precision
 from cvsd_model.fine import FineTarget
-from cvsd_model.verify import (FEATURES, QueryRays, confidence, determined, distinct, exclusive_confidence,
+from cvsd_model.verify import (FEATURES, QueryRays, confidence, determined, distinct, distinct_matrix, exclusive_confidence,
                                information_covariance, structure_mask, verify_pose)
 
 CFG = load_config("config/relocalization.yaml")
@@ -143,6 +143,10 @@ def test_distinct_and_exclusive_confidence():
     turned = np.eye(4)
     turned[:2, :2] = [[c, -s], [s, c]]
     assert distinct(a, turned, 2.0, 5.0)
+    poses = [a, b, translation(1.0), turned]
+    matrix = distinct_matrix(poses, 2.0, 5.0)
+    assert matrix.tolist() == [[i != j and distinct(p, q, 2.0, 5.0) for j, q in enumerate(poses)]
+                               for i, p in enumerate(poses)]
     # At most one of the poses is right; each p is independent evidence. Written out for two:
     # P(A | both) = pA (1 - pB) / (pA (1 - pB) + pB (1 - pA) + (1 - pA)(1 - pB)).
     for pa, pb in [(0.99, 0.99), (0.99, 0.5), (0.9, 0.0), (0.3, 0.6)]:
