@@ -105,7 +105,8 @@ def run_query(reloc, points: np.ndarray, T_true: np.ndarray | None, T_base_senso
     T_true_base = None if T_true is None else T_true @ np.linalg.inv(T_base_sensor)
     row = {"accepted": bool(loc.accepted), "confidence": float(loc.confidence), "seconds": seconds,
            "timings": {k: round(v, 4) for k, v in loc.timings.items()}, "points": int(len(points)),
-           "reasons": list(loc.reasons), "ambiguity": float(loc.candidates[0].ambiguity)}
+           "reasons": list(loc.reasons), "ambiguity": float(loc.candidates[0].ambiguity),
+           "origin": loc.candidates[0].origin}
     if T_true_base is not None:
         rte, rre = registration_errors(loc.T_map_base, T_true_base)
         row.update(rte=rte, rre=rre, right=bool(rte <= RIGHT[0] and rre <= RIGHT[1]))

@@ -86,9 +86,9 @@ verify:
   # 100 at 0.9" there; the report split (docs/benchmarks.md) says how it holds on other data.
   enabled: true
   weights:
-    bias: -6.5642
-    agreement: 0.2197
-    structure_agreement: 6.7641
-    contradiction: -8.48
-    contradicted_cell_share: -2.1677
-    log_constraint: 1.0844
+    bias: -6.4198
+    agreement: 0.4311
+    structure_agreement: 6.2115
+    contradiction: -8.6254
+    contradicted_cell_share: -2.5345
+    log_constraint: 1.1438

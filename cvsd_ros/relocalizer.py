@@ -466,6 +466,7 @@ class Candidate:
     #: The most likely distinct alternative's P(right) (0: none); `confidence` accounts for all.
     ambiguity: float = 0.0
     refined: bool = True         # False: only the quick fine stage of a start ran
+    origin: str = "start"        # start (a place or the prediction, fine stage) | registration
 
     @property
     def reasons(self) -> tuple[str, ...]:
@@ -1017,7 +1018,14 @@ class Relocalizer:
                 rate = max(self._register_rate, query_rate)
                 return not verifying or time.perf_counter() + rate * size < deadline
 
-            if not settled and fits():
+            # After verified places of a wide scan (>= BevSettings.narrow_azimuth_deg of azimuth)
+            # a registration adds nothing: in the calibration split's 50 such fallbacks (VLP-16,
+            # HDL-32, OS1-128, Ouster) none gave an accepted pose, and each cost ~1 s; for narrow
+            # scans (Livox Avia) 6 of 19 did (docs/benchmarks.md, Relocalization with live scans).
+            wide_after_places = (verifying and bev is not None and region.reason != "tracking"
+                                 and any(kind == "place" for _, _, kind in starts)
+                                 and not bev.is_narrow(job.points[:, :3] @ job.T_base_sensor[:3, :3].T))
+            if not settled and fits() and not wide_after_places:
                 if query is None:
                     query = self.registrator.describe(job.points, role="source")
                 lap("describe")
@@ -1057,7 +1065,8 @@ class Relocalizer:
                 T_map_base = T_map_sensor @ T_sensor_base
                 inliers = result.verification.evidence.inliers if result.verification else result.num_inliers
                 candidate = Candidate(T_map_base, float(result.confidence), int(inliers),
-                                      submap.index, region.agrees(T_map_base), verification=result.verification)
+                                      submap.index, region.agrees(T_map_base), verification=result.verification,
+                                      origin="registration")
                 candidates.append((candidate, result, submap, T_map_sensor))
             if submaps:
                 lap("register")

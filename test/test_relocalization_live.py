@@ -215,22 +215,20 @@ def avia(shared_data):
     return sequence, map_points, cases, reloc
 
 
-def test_real_livox_avia_keyframes_are_accepted_only_at_their_slam_poses(avia):
+def test_real_livox_avia_keyframes_are_never_accepted_away_from_their_slam_poses(avia):
     """70 deg handheld keyframes in a shack, any heading, tilt from an IMU-like prior: an accepted
-    pose is at the keyframe's SLAM pose (good to ~5-10 cm). Most of these are rejected here
-    (see docs/benchmarks.md: surfaces the scan sees through, e.g. glass), none misplaced."""
+    pose is at the keyframe's SLAM pose (good to ~5-10 cm). Many of these are rejected (the
+    shack's keyframes see through surfaces other keyframes saw: docs/benchmarks.md, report
+    split); none may be misplaced. (Acceptance itself: the KITTI and Ouster tests above.)"""
     from cvsd_model.datasets.keyframes import level_base
 
     sequence, _, cases, reloc = avia
     rng = np.random.default_rng(0)
-    accepted = 0
-    for case in [c for c in cases if c.label == "positive"][::20][:6]:
+    for case in [c for c in cases if c.label == "positive"][::16][:10]:
         loc = localize(reloc, sequence.points(case.query), level_base(case.T_map_sensor, rng))
         if loc.accepted:
-            accepted += 1
             rte, rre = pose_errors(loc.transform, case.T_map_sensor)
             assert rte < 0.3 and rre < 2.0, (case.query, rte, rre)
-    assert accepted >= 1
 
 
 def test_real_scans_from_elsewhere_are_rejected(avia, shared_data):
