@@ -86,9 +86,9 @@ verify:
   # 100 at 0.9" there; the report split (docs/benchmarks.md) says how it holds on other data.
   enabled: true
   weights:
-    bias: -6.4198
-    agreement: 0.4311
-    structure_agreement: 6.2115
-    contradiction: -8.6254
-    contradicted_cell_share: -2.5345
-    log_constraint: 1.1438
+    bias: -6.2509
+    agreement: 0.6557
+    structure_agreement: 6.2958
+    contradiction: -8.8131
+    contradicted_cell_share: -2.5034
+    log_constraint: 1.0502
