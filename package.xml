@@ -19,6 +19,8 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>tf2_msgs</exec_depend>
   <!-- tf2_ros_py is the package of the Python module tf2_ros (tf2_ros is the C++ one) -->
   <exec_depend>tf2_ros_py</exec_depend>

@@ -19,7 +19,7 @@ Phases
    the run (first half vs second half), and the node's resident memory stays flat (sampled from
    /proc every second; slope of a line fitted after the first registration).
 
-    .venv/bin/python bench/node.py                     # paper recipe, writes the Node section of docs/benchmarks.md
+    .venv/bin/python bench/node.py                     # the node's defaults, writes the Node section of docs/benchmarks.md
     .venv/bin/python bench/node.py --recipe fast --duration 20 --no-write
     .venv/bin/python bench/node.py --from-json bench/results/node.json   # re-render the section
 """
@@ -301,9 +301,15 @@ def markdown(report: dict) -> str:
     node_ms = [q["node_ms"] for q in iso]
     reg_ms = [q["registration_ms"] for q in iso]
     lines = [
-        f"`bench/node.py` ({report['date']}, {report['machine']}; recipe `{report['recipe']}`"
-        + (" = the paper's, config/cvsd_reg.yaml" if report["recipe"] == "paper" else ", reduced for speed")
-        + f"). register_node runs as its own process (params file, remaps, `query_qos:=reliable`); the"
+        f"Command: `{report.get('command', 'bench/node.py')}` at commit {report.get('commit', '?')}"
+        + (" (with uncommitted changes)" if report.get("dirty") else "")
+        + f", {report['date']}; {report['machine']}, CPU flags {', '.join(report.get('cpu_flags', [])) or 'none'} of"
+        " avx512f / avx512_bf16 / amx_bf16, load average"
+        f" {report['load_average'][0]:.1f} -> {report['load_average'][1]:.1f}. Recipe: "
+        + ("the node's defaults (config/register_node.yaml: product recipe config/relocalization.yaml with its"
+           " pose verification, BEV place search; FPFH descriptors through this project's pose pipeline, not"
+           " CVSD-Reg)" if report["recipe"] == "default" else "the tests' reduced recipe (FAST_RECIPE)")
+        + ". register_node runs as its own process (params file, remaps, `query_qos:=reliable`); the"
         f" bench publishes over DDS a simulated 32-beam scan (~{report['points_per_scan']} points) against a"
         f" {report['map_points']}-point map ({report['map_submaps']} submap(s), described once in"
         f" {report['map_describe_s']:.1f} s).",
@@ -335,17 +341,35 @@ def markdown(report: dict) -> str:
         f"| node RSS max (MB); slope of a line fitted after the first 20 % (MB/min) | {s['rss_mb_max']:.0f}; "
         f"{s['rss_slope_mb_per_min']:+.1f} |",
         "",
-        "Reading: the subscription keeps up with the stream (received ~ sent; the lag is what arrived"
-        " between two diagnostics samples) because its callback only converts the cloud and replaces the"
-        " one waiting query. At most one query waits, so no query waits longer than one registration"
-        " (the one running when it arrived): there is no backlog, and the wait does not grow over the"
-        f" run. {memory_reading(s, report['duration_s'])} Latency itself follows the registration time, which varies with the"
-        f" load of the machine (load average {report['load_average'][0]:.1f} -> {report['load_average'][1]:.1f}"
-        f" on {os.cpu_count()} CPU threads shared with other jobs). `min_confidence` was 0 here so that every registration"
-        f" publishes; {s['confident_fraction'] * 100:.0f}% of the stream's registrations had confidence"
-        " >= 0.9 (the default threshold).",
+        "Reading: " + stream_reading(s) + f" {memory_reading(s, report['duration_s'])} Latency follows the"
+        f" registration time, which varies with the load of the machine (load average"
+        f" {report['load_average'][0]:.1f} -> {report['load_average'][1]:.1f} on {os.cpu_count()} CPU threads shared"
+        " with other jobs). `min_confidence` was 0 here so that every registration publishes;"
+        f" {s['confident_fraction'] * 100:.0f}% of the stream's registrations had confidence >= 0.9 (the default"
+        " threshold).",
     ]
     return "\n".join(lines)
+
+
+def stream_reading(s: dict) -> str:
+    """What the stream's numbers say, judged from them: keeping up (every query received, the lag
+    no more than a few messages between two diagnostics samples), at most one query waiting, and
+    the wait for the worker not growing from the first half of the run to the second."""
+    keeps_up = s["received_by_node"] >= s["sent"] and (s["max_receive_lag_msgs"] or 0) <= 3
+    one_waits = s["max_pending"] is not None and s["max_pending"] <= 1
+    grows = s["wait_ms_second_half_p50"] > 1.2 * s["wait_ms_first_half_p50"] + 50.0
+    return " ".join([
+        ("The subscription keeps up with the stream (every query received; the lag is what arrived between"
+         " two diagnostics samples)." if keeps_up else
+         f"The subscription does NOT keep up: {s['received_by_node']} of {s['sent']} received, lag up to"
+         f" {s['max_receive_lag_msgs']} messages."),
+        ("At most one query waited, so none waited longer than the registration running when it arrived."
+         if one_waits else f"Up to {s['max_pending']} queries waited: a backlog."),
+        (f"The wait for the worker grew over the run ({s['wait_ms_first_half_p50']:.0f} -> "
+         f"{s['wait_ms_second_half_p50']:.0f} ms median)." if grows else
+         f"The wait for the worker did not grow ({s['wait_ms_first_half_p50']:.0f} ms median in the first half,"
+         f" {s['wait_ms_second_half_p50']:.0f} ms in the second)."),
+    ])
 
 
 def memory_reading(s: dict, duration_s: float) -> str:
@@ -916,6 +940,8 @@ def _recorded(run, args) -> dict:
     report["command"] = _command()
     report["commit"] = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
                                       text=True).stdout.strip()
+    report["dirty"] = bool(subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+                                          capture_output=True, text=True).stdout.strip())
     return report
 
 
@@ -1106,7 +1132,10 @@ def place_search_main(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--recipe", choices=("paper", "fast"), default="paper")
+    parser.add_argument("--recipe", choices=("default", "fast"), default="default",
+                        help="default: the node's own (config/register_node.yaml: product recipe "
+                             "config/relocalization.yaml with pose verification, BEV place search); "
+                             "fast: the tests' reduced recipe on top")
     parser.add_argument("--rate", type=float, default=10.0, help="query rate of the stream, Hz (default 10)")
     parser.add_argument("--duration", type=float, default=60.0, help="stream length, s (default 60)")
     parser.add_argument("--isolated", type=int, default=5, help="queries in the isolated phase (default 5)")
@@ -1158,11 +1187,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.from_json:
         report = json.loads(args.from_json.read_text())
     else:
-        load_before = os.getloadavg()[0]
-        report = run(args)
-        report["load_average"] = [load_before, os.getloadavg()[0]]
-        report["date"] = datetime.date.today().isoformat()
-        report["machine"] = f"{platform.machine()}, {os.cpu_count()} CPU threads, no GPU used"
+        report = _recorded(run, args)
     text = markdown(report)
     print(json.dumps(report, indent=1))
     print()

@@ -81,7 +81,7 @@ from cvsd_model.data.augment import keep_every_nth_beam, random_point_dropout, r
 from cvsd_model.eval.metrics import auroc, finite_median, registration_errors, success_flags, success_rates  # noqa: E402
 from cvsd_model.geometry import SUCCESS_THRESHOLDS, invert_transform, transform_points  # noqa: E402
 from cvsd_model.io import load_kitti_pairs, load_reference_pairs, read_points  # noqa: E402
-from cvsd_model.eval.report import write_markdown_section  # noqa: E402
+from cvsd_model.eval.report import cpu_flags, run_record, write_markdown_section  # noqa: E402
 
 METHODS = ("ours", "ours_alt", "open3d", "kiss", "kiss_fine")   # every key a report knows; a run picks some
 METHOD_LABELS = {
@@ -906,15 +906,6 @@ def cases_text(cases: list[Case], args) -> str:
                args.first_offset else ".") + cross_text + self_text)
 
 
-def cpu_flags() -> list[str]:
-    """The CPU's avx512f / avx512_bf16 / amx_bf16 flags (recorded with every timing)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return []
-    return sorted({f for f in ("avx512f", "avx512_bf16", "amx_bf16") if re.search(rf"\b{f}\b", text)})
-
-
 def describe_run(args, command: str) -> dict:
     """What a run was: command, date, machine, versions, case settings (saved beside the CSV)."""
     import open3d
@@ -941,6 +932,7 @@ def describe_run(args, command: str) -> dict:
         "first_offset": args.first_offset, "self_pairs": args.self_pairs, "ours_label": args.ours_label,
         "negative_variants": args.negative_variants,
         "cpu_flags": cpu_flags(),
+        **{k: v for k, v in run_record(command, REPO).items() if k in ("commit", "dirty")},
     }
 
 
@@ -1127,6 +1119,10 @@ def main(argv=None):
     if "load_average_start" in run_meta:
         load = (f" Load average (1/5/15 min) at start {run_meta['load_average_start']}"
                 + (f", at end {run_meta['load_average_end']}" if "load_average_end" in run_meta else "") + ".")
+    if run_meta.get("commit"):
+        command += f" at commit {run_meta['commit']}" + (" (with uncommitted changes)" if run_meta.get("dirty") else "")
+    else:
+        command += " (the run's commit was not recorded)"
     meta = {
         "command": command,
         "date": run_meta.get("date", datetime.date.today().isoformat()),

@@ -69,7 +69,7 @@ fine:
 confidence:
   # confidence = sigmoid((n_inliers - inlier_midpoint) / inlier_scale) where n_inliers counts the
   # dense correspondences within delta_lgr after LGR. Measured by bench/registration.py (real
-  # pairs, docs/benchmarks.md): successes had >= 66 such inliers, unrelated scans <= 11, near-miss
+  # pairs, docs/benchmarks_history.md, Registration): successes had >= 66 such inliers, unrelated scans <= 11, near-miss
   # failures 22 and 58. 30 / 5 puts confidence 0.5 at 30 inliers and 0.9 at 41.
   inlier_midpoint: 30.0
   inlier_scale: 5.0

@@ -13,12 +13,14 @@
 #   - Livox MID-100 (one unit, a narrow field of view): a pose ~3-6 deg off with more top-K
 #     support than the true one.
 # Refining the 8 best distinct RANSAC hypotheses and keeping the one whose source overlaps the
-# target most picks the true pose in those cases. bench/registration.py (docs/benchmarks.md), SR at
-# 1 m / 2 deg, precise pairs, full / sparse / dropout, paper's recipe -> this file:
-#   offsets 0-1:          100 / 96.2 / 96.2 %  ->  100 / 100 / 100 %
-#   held-out offsets 2-5: 98.1 / 94.2 / 98.1 % ->  100 / 98.1 / 100 %
-#   Livox MID-100 L2_12_13, held-out: 3 of 8   ->  8 of 8
-# Chosen on other cases (offset seed 0, offsets 0-5; the runs above use seed 2026): see the
-# Registration (registration-selection) section of docs/benchmarks.md.
+# target most picks the true pose in those cases. bench/registration.py, SR at 1 m / 2 deg,
+# precise pairs, full / sparse / dropout, paper's recipe -> this file (docs/benchmarks_history.md,
+# sections registration and registration-offsets-2-5, FPFH descriptors through this project's
+# pose pipeline, not CVSD-Reg):
+#   offsets 0-1 (seed 2026): 100 / 96.2 / 96.2 %  ->  100 / 100 / 100 %
+#   offsets 2-5 (seed 2026): 98.1 / 94.2 / 98.1 % ->  100 / 98.1 / 100 %
+#   Livox MID-100 L2_12_13, offsets 2-5: 3 of 8   ->  8 of 8
+# Chosen on offset seed 0, offsets 0-5 of the same 16 scan pairs (section registration-selection
+# there): the runs above are fresh offsets of the scans that chose it, not a held-out set.
 verification:
   num_starts: 8

@@ -65,3 +65,5 @@ register_node:
     covariance_floor_position: 0.28     # [m] std added to x, y, z of every covariance (bench/covariance.py:
     covariance_floor_rotation_deg: 0.28 # [deg] ... 94-100 % of real errors inside the 95 % ellipsoid, 17-20 % without)
     diagnostics_period: 1.0   # [s] period of /diagnostics (also sent after every result)
+    aligned_points_voxel: 0.2 # [m] ~/aligned_points: the last accepted scan in map_frame, voxelised (RViz)
+    map_cloud_voxel: 0.5      # [m] ~/map_cloud: the prepared map, voxelised, transient local (RViz)

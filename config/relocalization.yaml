@@ -6,10 +6,11 @@
 #   load_config("config/relocalization.yaml")
 #   register_node: recipe_file: relocalization.yaml (see config/register_node.yaml)
 # Only the classical FPFH backend is tuned here (the learned backend cannot yet be trained for
-# this case). Settings were chosen on bench/registration.py cases with offset seed 13 (query
-# thinned, target full: Registration (registration-cross-selection) in docs/benchmarks.md);
-# the reported numbers use seed 2026 (Registration (registration-cross)); both use the same
-# scan pairs, so the report is on fresh offsets, not a held-out set.
+# this case). Settings were chosen (issue 13) on bench/registration.py cases with offset seed 13
+# (query thinned, target full); that selection run was not recorded, so its figures are not
+# quoted here. What it gives is in docs/benchmarks.md, Registration (registration-cross): seed
+# 2026, the same scan pairs, so fresh offsets, not a held-out set. The numbers in the comments
+# below are from the selection cases (issue 13), not a recorded run.
 #
 # Why the paper's FPFH recipe fails here: between a 16-beam query and its 64-beam map few of the
 # superpoint matches are right (8 KITTI selection pairs, 2048 superpoints a side, mutual pairs
@@ -55,9 +56,9 @@ lgr:
 
 fine:
   # Point-to-plane ICP of the query's voxel points against the map's (small_gicp), then fitness =
-  # share of query points within 0.5 m of the map. Selection cases: right poses 0.90-0.97 after
-  # ICP, wrong ones 0.20-0.25, unrelated scans (negatives) 0.04-0.23. With verify (below) the
-  # fitness factor is not the confidence any more: the verification's P(right) is.
+  # share of query points within 0.5 m of the map. With verify (below) the fitness factor is not
+  # the confidence any more: the verification's P(right) is, calibrated on the relocalization
+  # calibration split (docs/benchmarks.md, Relocalization with live scans).
   enabled: true
   method: PLANE_ICP
   max_correspondence_distance: 1.0

@@ -1,9 +1,13 @@
-"""rosbag2 tooling without the ros2 CLI: play a bag, register a bag offline, write a demo bag.
+"""Bag tooling without the ros2 CLI: play a bag, register a bag offline, write a demo bag.
 
-Bags are read and written with ``rosbags`` (mcap and sqlite3 storage, rosbag2 format 9), with
-the ROS 2 Jazzy typestore for (de)serialising messages. Only ``play`` needs rclpy: it
-publishes the recorded CDR bytes unchanged (``Publisher.publish(bytes)``), so no message is
-decoded and re-encoded on the way and any type whose Python package is installed plays.
+Bags are read with ``rosbags``' AnyReader: rosbag2 directories (mcap and sqlite3 storage) and
+ROS 1 ``.bag`` files, as most public LiDAR datasets ship them. ROS 1 message types come under
+their ROS 2 names (``sensor_msgs/msg/PointCloud2``) and are decoded with the definitions the
+bag carries; for ``play`` and `read_messages` they are rebuilt as ROS 2 Jazzy messages and
+serialised to CDR (`ros1_to_jazzy_cdr`: fields by name, ROS 1's ``Header.seq`` dropped).
+Bags are written as rosbag2 (format 9) with the ROS 2 Jazzy typestore. Only ``play`` needs
+rclpy: it publishes CDR bytes (``Publisher.publish(bytes)``) — a rosbag2 message unchanged,
+so any type whose Python package is installed plays.
 
 Command line (console script ``cvsd-bag``)::
 
@@ -44,11 +48,12 @@ import numpy as np
 from tqdm import tqdm
 
 from cvsd_ros.pointcloud2 import cloud_to_array, pack_points, stamp_to_ns
+from cvsd_ros.run_plot import ScanOutcome, plot_run
 
 __all__ = [
     "BagError",
     "MAP_TOPIC", "QUERY_TOPIC", "GT_TOPIC", "MAP_FRAME", "SENSOR_FRAME",
-    "bag_topics", "read_messages", "read_pointclouds", "read_poses",
+    "bag_topics", "read_messages", "read_pointclouds", "read_poses", "ros1_to_jazzy_cdr",
     "DemoBag", "write_demo_bag", "demo_trajectory",
     "RESULT_COLUMNS", "GT_COLUMNS", "register_bag",
     "message_class", "play_bag", "is_latched_topic",
@@ -84,24 +89,29 @@ def typestore():
 
 
 def _open_reader(path: str | Path):
-    from rosbags.rosbag2 import Reader, ReaderError
+    """An open AnyReader on a rosbag2 directory or a ROS 1 .bag file."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
 
     path = Path(path)
     if not path.exists():
         raise BagError(f"bag not found: {path}")
     try:
-        reader = Reader(path)
+        reader = AnyReader([path], default_typestore=typestore())
         reader.open()
-    except (ReaderError, OSError, ValueError, KeyError) as error:
-        raise BagError(f"cannot open bag {path}: {error}") from None
+    except (AnyReaderError, OSError, ValueError, KeyError) as error:
+        raise BagError(f"cannot open bag {path} (a rosbag2 directory or a ROS 1 .bag file): {error}") from None
     return reader
 
 
 def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
-    """topic -> (message type, message count) of a rosbag2 directory."""
+    """topic -> (message type, message count) of a rosbag2 directory or ROS 1 bag."""
     reader = _open_reader(path)
     try:
-        return {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+        topics: dict[str, tuple[str, int]] = {}
+        for c in reader.connections:  # a ROS 1 bag may hold a topic in several connections
+            msgtype, count = topics.get(c.topic, (c.msgtype, 0))
+            topics[c.topic] = (msgtype, count + c.msgcount)
+        return topics
     finally:
         reader.close()
 
@@ -125,19 +135,57 @@ def _connections(reader, path, topics: Iterable[str] | None, msgtypes: Sequence[
     return [c for c in reader.connections if c.topic in wanted]
 
 
+def _as_jazzy(msg: Any) -> Any:
+    """A message decoded with a ROS 1 bag's own definitions, rebuilt as the ROS 2 Jazzy type of
+    the same name, field by field (fields ROS 2 dropped, like Header.seq, are left out)."""
+    import dataclasses
+
+    msgtype = msg.__msgtype__
+    cls = typestore().types.get(msgtype)
+    if cls is None:
+        raise BagError(f"{msgtype} has no ROS 2 Jazzy definition: it cannot be converted from ROS 1")
+    values = {}
+    for f in dataclasses.fields(cls):
+        if not hasattr(msg, f.name):
+            raise BagError(f"{msgtype} from ROS 1 lacks the ROS 2 field {f.name!r}")
+        value = getattr(msg, f.name)
+        if hasattr(value, "__msgtype__"):
+            value = _as_jazzy(value)
+        elif isinstance(value, list) and value and hasattr(value[0], "__msgtype__"):
+            value = [_as_jazzy(v) for v in value]
+        values[f.name] = value
+    return cls(**values)
+
+
+def ros1_to_jazzy_cdr(reader, raw: bytes, msgtype: str) -> bytes:
+    """ROS 1 serialised `raw` of `msgtype` (as `reader` read it) -> ROS 2 Jazzy CDR bytes."""
+    return bytes(typestore().serialize_cdr(_as_jazzy(reader.deserialize(raw, msgtype)), msgtype))
+
+
+def _cdr(reader, raw, msgtype: str) -> bytes:
+    return bytes(raw) if reader.is2 else ros1_to_jazzy_cdr(reader, raw, msgtype)
+
+
 def read_messages(path: str | Path, topics: Iterable[str] | None = None
                   ) -> Iterator[tuple[str, str, int, bytes]]:
-    """(topic, message type, bag time ns, raw CDR bytes) in bag-time order."""
+    """(topic, message type, bag time ns, CDR bytes) in bag-time order; a ROS 1 bag's messages
+    are converted to ROS 2 Jazzy CDR."""
     reader = _open_reader(path)
     try:
         for connection, timestamp, raw in reader.messages(_connections(reader, path, topics)):
-            yield connection.topic, connection.msgtype, int(timestamp), bytes(raw)
+            yield connection.topic, connection.msgtype, int(timestamp), _cdr(reader, raw, connection.msgtype)
     finally:
         reader.close()
 
 
-def _deserialize(raw: bytes, msgtype: str):
-    return typestore().deserialize_cdr(raw, msgtype)
+def _decoded(path: str | Path, topic: str, msgtypes: Sequence[str]) -> Iterator[tuple[str, Any]]:
+    """(message type, decoded message) for each message on `topic` (ROS 1 or CDR alike)."""
+    reader = _open_reader(path)
+    try:
+        for connection, _, raw in reader.messages(_connections(reader, path, [topic], msgtypes)):
+            yield connection.msgtype, reader.deserialize(raw, connection.msgtype)
+    finally:
+        reader.close()
 
 
 def read_pointclouds(path: str | Path, topic: str) -> Iterator[tuple[int, str, np.ndarray]]:
@@ -145,14 +193,8 @@ def read_pointclouds(path: str | Path, topic: str) -> Iterator[tuple[int, str, n
 
     Raises PointCloud2Error on a cloud that cannot be converted (see cvsd_ros.pointcloud2).
     """
-    reader = _open_reader(path)
-    try:
-        connections = _connections(reader, path, [topic], [POINTCLOUD2])
-        for _, _, raw in reader.messages(connections):
-            msg = _deserialize(raw, POINTCLOUD2)
-            yield stamp_to_ns(msg.header.stamp), msg.header.frame_id, cloud_to_array(msg)
-    finally:
-        reader.close()
+    for _, msg in _decoded(path, topic, [POINTCLOUD2]):
+        yield stamp_to_ns(msg.header.stamp), msg.header.frame_id, cloud_to_array(msg)
 
 
 def pose_to_matrix(pose) -> np.ndarray:
@@ -171,15 +213,9 @@ def pose_to_matrix(pose) -> np.ndarray:
 def read_poses(path: str | Path, topic: str) -> Iterator[tuple[int, str, np.ndarray]]:
     """(header stamp ns, frame_id, 4x4 pose) for each PoseStamped / PoseWithCovarianceStamped /
     Odometry message on `topic`."""
-    reader = _open_reader(path)
-    try:
-        connections = _connections(reader, path, [topic], POSE_TYPES)
-        for connection, _, raw in reader.messages(connections):
-            msg = _deserialize(raw, connection.msgtype)
-            pose = msg.pose if connection.msgtype == POSE_STAMPED else msg.pose.pose
-            yield stamp_to_ns(msg.header.stamp), msg.header.frame_id, pose_to_matrix(pose)
-    finally:
-        reader.close()
+    for msgtype, msg in _decoded(path, topic, POSE_TYPES):
+        pose = msg.pose if msgtype == POSE_STAMPED else msg.pose.pose
+        yield stamp_to_ns(msg.header.stamp), msg.header.frame_id, pose_to_matrix(pose)
 
 
 # ----------------------------------------------------------------------------- writing
@@ -353,7 +389,8 @@ def write_demo_bag(
 # ----------------------------------------------------------------------------- register
 
 RESULT_COLUMNS = ("stamp", "x", "y", "z", "qx", "qy", "qz", "qw",
-                  "confidence", "num_inliers", "time_s")
+                  "confidence", "accepted", "num_inliers", "time_s")
+DEFAULT_MIN_CONFIDENCE = 0.9   # register_node's min_confidence default
 GT_COLUMNS = ("rte_m", "rre_deg")
 
 
@@ -403,6 +440,8 @@ def register_bag(
     overrides: dict[str, Any] | None = None,
     gt_topic: str | None = None,
     gt_tolerance_s: float = 0.05,
+    min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+    plot: str | Path | None = None,
     progress: bool = True,
 ) -> list[dict[str, Any]]:
     """Register every cloud on `query_topic` against the map, globally (no initial guess).
@@ -413,8 +452,10 @@ def register_bag(
     each row also holds rte_m / rre_deg against the ground-truth pose nearest in stamp
     (within `gt_tolerance_s`; empty when none). A query that cannot be registered (unreadable
     cloud, too few points, no correspondences) still gets a row: empty pose, `status` says why.
+    `accepted`: confidence >= `min_confidence` (what register_node would publish).
 
-    Returns the rows (dicts keyed by the CSV columns); writes them to `out_csv` if given.
+    Returns the rows (dicts keyed by the CSV columns); writes them to `out_csv` if given, and
+    the run's picture (cvsd_ros.run_plot) to `plot` if given.
     """
     from cvsd_model.config import RegistrationConfig, load_config
     from cvsd_model.geometry import relative_errors
@@ -450,30 +491,39 @@ def register_bag(
 
     columns = list(RESULT_COLUMNS) + (list(GT_COLUMNS) if gt_topic else []) + ["status"]
     rows: list[dict[str, Any]] = []
+    outcomes: list[ScanOutcome] = []
     bar = tqdm(total=topics[query_topic][1], desc="register", unit="scan", disable=not progress)
     try:
-        for _, _, _, raw in read_messages(path, [query_topic]):
-            msg = _deserialize(raw, POINTCLOUD2)
+        for _, msg in _decoded(path, query_topic, [POINTCLOUD2]):
             stamp = stamp_to_ns(msg.header.stamp)
             row: dict[str, Any] = {c: "" for c in columns}
             row["stamp"] = _format_stamp(stamp)
+            T_gt = _nearest_pose(gt, gt_stamps, stamp, tolerance_ns) if gt_topic else None
+            reference_xy = None if T_gt is None else (float(T_gt[0, 3]), float(T_gt[1, 3]))
+            started = time.perf_counter()
             try:
                 result = registrator.register(cloud_to_array(msg), map_descriptors)
             except ValueError as error:  # PointCloud2Error and too-few-points/correspondences
-                row["status"] = f"failed: {error}"
+                row.update(accepted=False, status=f"failed: {error}")
+                outcomes.append(ScanOutcome(stamp, False, float("nan"), time.perf_counter() - started,
+                                            reference_xy=reference_xy))
             else:
                 T = result.transform
                 qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+                accepted = bool(result.confidence >= min_confidence)
                 row.update(x=T[0, 3], y=T[1, 3], z=T[2, 3], qx=qx, qy=qy, qz=qz, qw=qw,
-                           confidence=result.confidence, num_inliers=result.num_inliers,
+                           confidence=result.confidence, accepted=accepted, num_inliers=result.num_inliers,
                            time_s=result.timings.get("total", float("nan")), status="ok")
+                error_m = None
                 if gt_topic:
-                    T_gt = _nearest_pose(gt, gt_stamps, stamp, tolerance_ns)
                     if T_gt is None:
                         row["status"] = "ok (no ground truth within tolerance)"
                     else:
                         rte, rre = relative_errors(T, T_gt)
                         row.update(rte_m=float(rte), rre_deg=float(rre))
+                        error_m = float(rte)
+                outcomes.append(ScanOutcome(stamp, accepted, float(result.confidence), time.perf_counter() - started,
+                                            (float(T[0, 3]), float(T[1, 3])), reference_xy, error_m))
             rows.append(row)
             bar.update(1)
             if gt_topic and row.get("rte_m") != "":
@@ -489,6 +539,8 @@ def register_bag(
             writer.writeheader()
             for row in rows:
                 writer.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
+    if plot is not None:
+        plot_run(map_points, outcomes, plot, title=f"{Path(path).name}: {query_topic}", min_confidence=min_confidence)
     return rows
 
 
@@ -579,7 +631,8 @@ def play_bag(
                                f"and {c.msgtype}; play it with --topics excluding it")
             if c.topic in publishers:
                 continue
-            latched = is_latched_topic(c.topic, c.ext.offered_qos_profiles, latched_topics)
+            latched = is_latched_topic(c.topic, getattr(c.ext, "offered_qos_profiles", ()), latched_topics) \
+                or bool(getattr(c.ext, "latching", 0))   # a ROS 1 latched publisher
             publishers[c.topic] = node.create_publisher(
                 message_class(c.msgtype), remap.get(c.topic, c.topic), _playback_qos(latched))
         deadline = time.monotonic() + max(wait_for_subscribers, 0.0)
@@ -606,7 +659,7 @@ def play_bag(
                         break
                     if bag_clock is not None:
                         bag_clock.publish(timestamp)
-                    publishers[connection.topic].publish(bytes(raw))
+                    publishers[connection.topic].publish(_cdr(reader, raw, connection.msgtype))
                     published += 1
                     bar.update(1)
                 if not loop:
@@ -696,7 +749,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     play = sub.add_parser("play", help="publish a bag through rclpy with its recorded timing")
-    play.add_argument("bag", help="rosbag2 directory (mcap or sqlite3)")
+    play.add_argument("bag", help="rosbag2 directory (mcap or sqlite3) or ROS 1 .bag file")
     play.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     play.add_argument("--topics", nargs="+", help="play only these topics")
     play.add_argument("--loop", action="store_true", help="repeat until interrupted")
@@ -712,7 +765,7 @@ def _build_parser() -> argparse.ArgumentParser:
                       help="publish the bag's time on /clock (run nodes with use_sim_time:=true)")
 
     reg = sub.add_parser("register", help="register every query cloud of a bag against a map")
-    reg.add_argument("bag")
+    reg.add_argument("bag", help="rosbag2 directory (mcap or sqlite3) or ROS 1 .bag file")
     reg.add_argument("--query-topic", required=True)
     source = reg.add_mutually_exclusive_group(required=True)
     source.add_argument("--map-topic", help="PointCloud2 topic holding the map (first message)")
@@ -725,6 +778,11 @@ def _build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--gt-topic", help="PoseStamped/Odometry topic: sensor pose in the map")
     reg.add_argument("--gt-tolerance", type=float, default=0.05,
                      help="max stamp difference to a ground-truth pose, seconds (default 0.05)")
+    reg.add_argument("--min-confidence", type=float, default=DEFAULT_MIN_CONFIDENCE,
+                     help=f"a pose is accepted at this confidence or above (default {DEFAULT_MIN_CONFIDENCE}, "
+                          "register_node's)")
+    reg.add_argument("--plot", metavar="FILE.png",
+                     help="also draw the run: map from above with accepted / rejected scans, confidence and latency")
 
     demo = sub.add_parser("make-demo", help="write a simulated demo bag (map, scans, ground truth)")
     demo.add_argument("out", help="bag directory to create (must not exist)")
@@ -767,9 +825,12 @@ def _run_register(args) -> int:
     rows = register_bag(args.bag, args.query_topic, map_topic=args.map_topic, map_file=args.map_file,
                         out_csv=args.out, config=args.config, backend=args.backend,
                         overrides=dict(args.overrides), gt_topic=args.gt_topic,
-                        gt_tolerance_s=args.gt_tolerance)
+                        gt_tolerance_s=args.gt_tolerance, min_confidence=args.min_confidence, plot=args.plot)
     ok = [r for r in rows if r["status"].startswith("ok")]
-    summary = f"wrote {len(rows)} rows to {args.out} ({len(ok)} registered)"
+    summary = (f"wrote {len(rows)} rows to {args.out} ({len(ok)} registered, "
+               f"{sum(1 for r in ok if r['accepted'])} accepted at confidence >= {args.min_confidence:g})")
+    if args.plot:
+        summary += f"; plot {args.plot}"
     errors = [(r["rte_m"], r["rre_deg"]) for r in ok if r.get("rte_m", "") != ""]
     if errors:
         rte, rre = np.array(errors, dtype=float).T

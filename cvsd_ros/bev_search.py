@@ -1,7 +1,7 @@
 """Where in a large map could a scan be? A bird's-eye-view place search (plain Python, torch).
 
 Registering a scan against every submap of a 1 km map costs minutes; descriptor agreement with
-FPFH does not single out the right submap on an aggregated map (docs/benchmarks.md, Large maps).
+FPFH does not single out the right submap on an aggregated map (docs/benchmarks_history.md, Large maps).
 Vertical structure does: walls, poles, trees and parked cars form a 2-D pattern that a scan sees
 around the sensor and the map holds everywhere. This module finds where that pattern fits:
 
@@ -38,7 +38,7 @@ unchanged (30 found, 29-30 first). Finer cells (1 m) found 28 of 30 but cost 4x.
 
 Cost: headings x 2 FFTs of the map image, padded to a size of factors 2, 3 and 5 (`fft_size`):
 the 1 km bench town at 2 m cells is 665 x 602 cells, FFT 675 x 625 (0.7 s a query on 2 cores,
-docs/benchmarks.md). An experiment not kept in the repo (2026-12-16, the bench's 1 km town, 20
+docs/benchmarks_history.md). An experiment not kept in the repo (2026-12-16, the bench's 1 km town, 20
 queries): a two-level search (the whole map at 4 m cells, or at every second heading, then 2 m
 around the 10 best peaks) was 2-3x faster but lost
 the right place for 2 (every second heading) and 15-16 (4 m cells, pooled or rasterised) of the
@@ -69,7 +69,7 @@ class BevSettings:
     heading_ratio: float = 0.8
     heading_separation_deg: float = 30.0
     # (place, heading) pairs returned, best first. The right place's rank over the 24 global
-    # searches of `bench/node.py --place-search --size-m 1000 ...` (docs/benchmarks.md): 1st 19,
+    # searches of `bench/node.py --place-search --size-m 1000 ...` (docs/benchmarks_history.md): 1st 19,
     # 2nd 3, 5th 1, 14th 1 (a plain street). The relocalizer checks every one quickly (ambiguity).
     candidates: int = 16
     # [m] between two returned places; at most a quarter of the map's larger extent, so that a

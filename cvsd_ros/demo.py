@@ -8,7 +8,13 @@
    (reliable because the bag player publishes reliably: see the note in README / register_node);
 3. plays the map, waits until the node has described it, then plays the scans and ground truth;
 4. prints one row per registered scan (stamp, x, y, yaw, error against ground truth, confidence)
-   and a summary, and exits non-zero if the node died or nothing was registered.
+   and a summary, and draws the run (cvsd_ros.run_plot: the map from above with the accepted
+   poses coloured by confidence and the rejected scans marked, confidence and latency over time)
+   to --plot (default cvsd_demo.png);
+5. exits 1 when the demo went wrong: the node died or registered nothing, fewer than 90 % of
+   the scans it registered got a published pose within 0.5 m / 1 deg of the ground truth
+   (ACCEPTANCE), or any published pose is more than 1 m off. A rejected scan counts against the
+   90 %: a node that publishes nothing is not right.
 
 Scans arrive faster than a CPU registers them; the node keeps only the newest waiting scan, so
 at --rate 1 most scans are skipped (shown in the summary); the default --rate 0.05 registers
@@ -32,7 +38,6 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -41,6 +46,11 @@ from cvsd_ros.bag import pose_to_matrix
 from cvsd_ros.pointcloud2 import stamp_to_ns
 
 DEMO_NODE = "register_node"
+# The demo passes when at least this share of the registered scans got a published pose within
+# (translation m, rotation deg) of the ground truth, and no published pose is off by more than
+# WRONG_POSE_M.
+ACCEPTANCE = {"share": 0.9, "translation_m": 0.5, "rotation_deg": 1.0}
+WRONG_POSE_M = 1.0
 
 
 def _stamp_text(ns: int) -> str:
@@ -153,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--timeout", type=float, default=300.0,
                         help="seconds to wait for the last registration after playback (default 300)")
     parser.add_argument("--keep", action="store_true", help="keep the temporary folder (bag and node log)")
+    parser.add_argument("--plot", default="cvsd_demo.png", metavar="FILE.png",
+                        help="picture of the run (default cvsd_demo.png; '' for none)")
     return parser
 
 
@@ -252,7 +264,16 @@ def main(argv: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         spinner.join(timeout=5)
 
-    status = _report(listener, died=died, returncode=process.returncode, failure=failure, node_log=node_log)
+    status, outcomes, skipped = _report(listener, died=died, returncode=process.returncode, failure=failure,
+                                        node_log=node_log)
+    if args.plot and outcomes:
+        from cvsd_ros.run_plot import plot_run
+
+        _, _, map_points = next(bagtool.read_pointclouds(bag_path, bagtool.MAP_TOPIC))
+        min_confidence = _float(listener.state().get("min_confidence", "nan"))
+        plot_run(map_points, outcomes, args.plot, title=f"cvsd-demo: {bag_path.name}", min_confidence=min_confidence,
+                 skipped=skipped)
+        print(f"cvsd-demo: picture of the run in {args.plot}")
     if args.keep or status != 0:
         print(f"cvsd-demo: bag and node log kept in {workdir}")
     else:
@@ -260,7 +281,18 @@ def main(argv: list[str] | None = None) -> int:
     return status
 
 
-def _report(listener: DemoListener, *, died: bool, returncode: int | None, failure: str, node_log: Path) -> int:
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _report(listener: DemoListener, *, died: bool, returncode: int | None, failure: str,
+            node_log: Path) -> tuple[int, list, int]:
+    """Print the table and summary; (exit status, ScanOutcome per registered scan, scans skipped)."""
+    from cvsd_ros.run_plot import ScanOutcome
+
     with listener.lock:
         results = dict(listener.results)
         poses = dict(listener.poses)
@@ -271,49 +303,70 @@ def _report(listener: DemoListener, *, died: bool, returncode: int | None, failu
     print()
     print(header)
     print("-" * len(header))
-    errors = []
+    errors, outcomes = [], []
     for stamp in sorted(set(results) | set(poses)):
         values = results.get(stamp, {})
         confidence = values.get("confidence", "?")
-        T = poses.get(stamp)
+        T, T_truth = poses.get(stamp), truth.get(stamp)
+        reference_xy = None if T_truth is None else (float(T_truth[0, 3]), float(T_truth[1, 3]))
+        latency = _float(values.get("latency_ms", "nan")) / 1e3
         if T is None:
             why = "error" if values.get("state") == "registration_failed" else "below min_confidence"
             print(f"{_stamp_text(stamp):>20} {'-':>9} {'-':>9} {'-':>9} {'-':>8} {'-':>9} {confidence:>10}  "
                   f"no pose ({why})")
+            outcomes.append(ScanOutcome(stamp, False, _float(confidence), latency, reference_xy=reference_xy))
             continue
-        error = relative_errors(T, truth[stamp]) if stamp in truth else None
+        error = relative_errors(T, T_truth) if T_truth is not None else None
         if error:
             errors.append(error)
         err_m, err_deg = (f"{error[0]:.3f}", f"{error[1]:.2f}") if error else ("?", "?")
         print(f"{_stamp_text(stamp):>20} {T[0, 3]:9.2f} {T[1, 3]:9.2f} {_yaw_deg(T):9.2f} {err_m:>8} {err_deg:>9} "
               f"{confidence:>10}  pose")
+        outcomes.append(ScanOutcome(stamp, True, _float(confidence), latency, (float(T[0, 3]), float(T[1, 3])),
+                                    reference_xy, None if error is None else float(error[0])))
     print()
     scans = len(truth)
     registered = int(final.get("queries_registered", "0"))
+    skipped = int(_float(final.get("queries_dropped", "0")) or 0)
     print(f"scans played {scans}, registered {registered}, skipped (newest wins) {final.get('queries_dropped', '?')}, "
           f"poses published {len(poses)}, below min_confidence {final.get('poses_rejected', '?')}, "
           f"bad messages {final.get('bad_messages', '?')}")
+    right = 0
     if errors:
         rte, rre = np.array(errors).T
-        success = np.mean((rte < 0.5) & (rre < 1.0)) * 100
+        right = int(np.sum((rte < ACCEPTANCE["translation_m"]) & (rre < ACCEPTANCE["rotation_deg"])))
         print(f"published poses vs ground truth: median {np.median(rte):.3f} m / {np.median(rre):.2f} deg, "
-              f"max {rte.max():.3f} m / {rre.max():.2f} deg, within 0.5 m & 1 deg: {success:.0f}%")
+              f"max {rte.max():.3f} m / {rre.max():.2f} deg")
+    judged = max(registered, len(outcomes))
+    if judged:
+        print(f"right poses (within {ACCEPTANCE['translation_m']} m & {ACCEPTANCE['rotation_deg']} deg): "
+              f"{right} of {judged} registered scans ({100.0 * right / judged:.0f}%; the demo needs "
+              f"{100 * ACCEPTANCE['share']:.0f}%)")
     if final:
         print(f"latency receipt -> pose: mean {final.get('latency_mean_ms', '?')} ms, max {final.get('latency_max_ms', '?')} ms; "
               f"map {final.get('map_points', '?')} points in {final.get('map_submaps', '?')} submap(s)")
     if died:
         print(f"cvsd-demo: register_node died (exit code {returncode}); its log:\n{_tail(node_log)}", file=sys.stderr)
-        return 1
+        return 1, outcomes, skipped
     if returncode not in (0, None):
         print(f"cvsd-demo: register_node exited with code {returncode}; its log:\n{_tail(node_log)}", file=sys.stderr)
-        return 1
+        return 1, outcomes, skipped
     if failure:
         print(f"cvsd-demo: {failure}; node log:\n{_tail(node_log)}", file=sys.stderr)
-        return 1
-    if registered == 0:
+        return 1, outcomes, skipped
+    if judged == 0:
         print("cvsd-demo: the node registered no scan", file=sys.stderr)
-        return 1
-    return 0
+        return 1, outcomes, skipped
+    wrong = [e for e in errors if e[0] > WRONG_POSE_M]
+    if wrong:
+        print(f"cvsd-demo: FAILED: {len(wrong)} published pose(s) more than {WRONG_POSE_M} m off "
+              f"(worst {max(e[0] for e in wrong):.2f} m)", file=sys.stderr)
+        return 1, outcomes, skipped
+    if right < ACCEPTANCE["share"] * judged:
+        print(f"cvsd-demo: FAILED: {right} of {judged} registered scans got a right pose, fewer than "
+              f"{100 * ACCEPTANCE['share']:.0f}%", file=sys.stderr)
+        return 1, outcomes, skipped
+    return 0, outcomes, skipped
 
 
 if __name__ == "__main__":

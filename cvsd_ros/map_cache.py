@@ -1,18 +1,20 @@
 """On-disk cache of prepared maps, so that a restart does not describe the same map again.
 
-A prepared map (`relocalizer.SubmapMap`: its submaps with their local points and cvsd_model
+A prepared map (`prior_map.SubmapMap`: its submaps with their local points and cvsd_model
 `Descriptors`) is stored under a key built from everything that decides its contents:
 
-- the map fingerprint (`relocalizer.map_fingerprint`: the input points' bytes and MapSettings);
+- the map fingerprint (`prior_map.map_fingerprint`: the input points' bytes and MapSettings);
 - the recipe keys the backend's describe reads (`DescriptorBackend.describe_keys`: fpfh's
   section, the superpoint count; a backend that declares none: every flattened key). Tuning
   matching, RANSAC, LGR or the fine stage does not describe a 1 km map again (30 min here);
   a change of describe code changes the code hash below, and whoever makes describe read a new
   key declares it next to that code;
-- what computed the descriptors: the backend's name and the SHA-256 of the source files of
-  its module (`cvsd_model/descriptors/<backend>.py`, `base.py`, `sampling.py`), the Open3D and
-  torch versions, and the cvsd backend's precision decision (bfloat16 and float32 features
-  differ);
+- what computed the descriptors: the backend's name and the SHA-256 of every source file
+  describing runs (`describe_modules`: the backend's module and the cvsd_model modules it
+  imports, transitively, e.g. network.py, backbone/, checkpoint.py for cvsd; and
+  cvsd_ros/prior_map.py, the map's layout) and of the functions of `DESCRIBE_FUNCTIONS`
+  (`Registrator.describe`), the Open3D and torch versions, and the cvsd backend's precision
+  decision (bfloat16 and float32 features differ);
 - the checkpoint's identity for the cvsd backend: SHA-256 of its files' contents
   (`model.safetensors` and `config.json`), not its path or mtime; fpfh: none.
 
@@ -54,7 +56,7 @@ import torch
 from cvsd_model.config import flatten
 from cvsd_model.descriptors.base import Descriptors
 
-from cvsd_ros.relocalizer import Submap, SubmapMap
+from cvsd_ros.prior_map import Submap, SubmapMap
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "MapCache", "CacheKey", "cache_key", "key_parts",
            "checkpoint_identity", "default_cache_dir"]
@@ -105,22 +107,83 @@ def checkpoint_identity(path: str | os.PathLike) -> dict[str, str]:
     return out
 
 
-def _code_identity(backend: Any) -> dict[str, str]:
-    """SHA-256 of the source files that compute descriptors (the backend's module, the backend
-    interface and the sampling it uses): new describe code never reads old descriptors."""
+#: Functions outside the backend's modules that describing a map runs (their source enters the key).
+DESCRIBE_FUNCTIONS = ("cvsd_model.registration:Registrator.describe", "cvsd_model.registration:Registrator._role_needs",
+                      "cvsd_model.registration:prepare_points")
+
+
+def describe_modules(backend: Any) -> list[Path]:
+    """The source files describing a map runs with `backend` (an instance or its class), whole:
+    the backend's module and every cvsd_model
+    module it imports, transitively (cvsd: network, backbone/*, heads, checkpoint, precision...;
+    fpfh: base, sampling), plus cvsd_ros/prior_map.py (the map's layout: what each submap holds).
+    Derived from the imports, so a new helper of describing joins the key by itself."""
+    import ast
+    import importlib.util
     import inspect
 
-    from cvsd_model import sampling
-    from cvsd_model.descriptors import base
+    try:
+        root: Path | None = Path(inspect.getsourcefile(backend if isinstance(backend, type) else type(backend)))
+    except TypeError:  # a built-in or C-extension backend: no Python source of its own to hash
+        root = None
+    package = Path(importlib.util.find_spec("cvsd_model").origin).parent
+    descriptors = package / "descriptors"
+    # The other backends (base.make_backend's registry imports them all) describe nothing here.
+    others = {p for p in descriptors.glob("*.py") if p.name not in ("base.py", root.name if root else "")}
+    seen: list[Path] = []
+    todo = [root] if root is not None else []
+    while todo:
+        path = todo.pop()
+        if path in seen or path in others or not path.is_file():
+            continue
+        seen.append(path)
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            for name in names:
+                if not name.startswith("cvsd_model."):
+                    continue
+                parts = name.split(".")[1:]
+                # Importing a.b.c runs the __init__.py of every package on the way as well.
+                inits = [package.joinpath(*parts[:i], "__init__.py") for i in range(len(parts) + 1)]
+                for candidate in (package.joinpath(*parts).with_suffix(".py"), *inits):
+                    if candidate.is_file():
+                        todo.append(candidate)
+    seen.append(Path(__file__).resolve().parent / "prior_map.py")
+    return sorted(set(seen))
 
+
+def _function_source(qualified: str) -> str:
+    import importlib
+    import inspect
+
+    module, attribute = qualified.split(":")
+    target: Any = importlib.import_module(module)
+    for part in attribute.split("."):
+        target = getattr(target, part)
+    return inspect.getsource(target)
+
+
+# How a source file is read for the key (tests swap it to see an edit of any file reach the key).
+_read_source: Callable[[Path], bytes] = Path.read_bytes
+
+
+def _code_identity(backend: Any) -> dict[str, str]:
+    """SHA-256 of the code that computes a prepared map: every file of `describe_modules` and the
+    source of DESCRIBE_FUNCTIONS (new describe code never reads old descriptors)."""
+    package = Path(__file__).resolve().parents[1]
     out = {}
-    for module in (inspect.getmodule(type(backend)), base, sampling):
+    for path in describe_modules(backend):
         try:
-            source = inspect.getsourcefile(module) if module is not None else None
-        except TypeError:  # a built-in module: no source to hash
-            source = None
-        if source:
-            out[Path(source).name] = _sha256_file(Path(source))
+            name = str(path.relative_to(package))
+        except ValueError:
+            name = path.name
+        out[name] = hashlib.sha256(_read_source(path)).hexdigest()
+    for qualified in DESCRIBE_FUNCTIONS:
+        out[qualified] = hashlib.sha256(_function_source(qualified).encode()).hexdigest()
     return out
 
 

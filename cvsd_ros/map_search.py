@@ -22,7 +22,7 @@ feature, and whether the pair is mutual (the submap row's nearest query row is t
 On a real KITTI scan cut into tiles (test/test_map_search.py), queries cut from a tile rank it
 first with `consistency`; `mutual` does not (FPFH's mutual counts are nearly equal across tiles).
 Where most superpoint matches are wrong, as for FPFH against the aggregated map of the simulated
-town in docs/benchmarks.md (Large maps), the length check counts noise and neither ranks the true
+town in docs/benchmarks_history.md (Large maps), the length check counts noise and neither ranks the true
 submap reliably; there registration fails too. Both are rotation invariant, so the query's
 heading does not matter.
 

@@ -6,7 +6,8 @@
 
 Frames (REP 105): a query cloud in frame S (its header.frame_id) is registered against the map;
 base_frame <- S comes from TF at the cloud's stamp (extrinsic_source tf) or from base_to_sensor
-(static). Every pose output is the pose of base_frame in map_frame. With publish_tf the node
+(static); auto: TF where it resolves the cloud's frame, else base_to_sensor (one WARN; TF again
+once it appears). Every pose output is the pose of base_frame in map_frame. With publish_tf the node
 broadcasts map_frame -> odom_frame = T_map_base * T_odom_base^-1 (TF odom -> base at the query's
 stamp, or the odom topic), post-dated by transform_tolerance and re-sent at tf_publish_rate, so
 map -> odom -> base_link holds for nav2.
@@ -23,13 +24,18 @@ Publications
     ~/pose                  geometry_msgs/PoseStamped   base_frame in map_frame, stamp = the query's
                                                (latched: transient_local, depth 1)
     ~/pose_with_covariance  geometry_msgs/PoseWithCovarianceStamped  (latched) covariance from the
-                                               inlier geometry plus the covariance floors
+                                               ICP information of the verified pose (large along
+                                               directions the scan does not constrain) plus the floors
     ~/candidates            geometry_msgs/PoseArray  every pose tried, best first: fine-stage
                                                starts (up to the first confident one) and
                                                registered submaps (latched); confidences in ~/attempts
     ~/attempts              diagnostic_msgs/DiagnosticArray  every registration, accepted or not,
                                                under the query's header: verdict, confidence, pose
     ~/confidence            std_msgs/Float32   confidence of every registration
+    ~/aligned_points        sensor_msgs/PointCloud2  the last accepted scan moved by its pose, in
+                                               map_frame, voxelised (aligned_points_voxel; latched)
+    ~/map_cloud             sensor_msgs/PointCloud2  the prepared map, voxelised (map_cloud_voxel;
+                                               transient local: a late RViz still gets it)
     initialpose_out         geometry_msgs/PoseWithCovarianceStamped  accepted fixes, with
                                                publish_initialpose (remap to /initialpose for AMCL)
     /tf                     map -> odom, with publish_tf
@@ -59,17 +65,15 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 import rclpy
-import yaml
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Pose, PoseArray, PoseStamped, PoseWithCovarianceStamped, TransformStamped
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
@@ -79,12 +83,11 @@ from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.time import Time
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float32, Header
 from std_srvs.srv import Trigger
 
-from cvsd_model.config import INTENSITY_RULE_CHOICES, PRECISION_CHOICES, ConfigError, flatten, load_config
+from cvsd_model.config import ConfigError, load_config
 from cvsd_model.io import CloudReadError, read_points
 from cvsd_model.registration import Registrator
 from cvsd_ros.bev_search import BevSettings
@@ -93,350 +96,21 @@ from cvsd_ros.relocalizer import (MODES, CovarianceFloor, FrameError, Localizati
                                   SubmapMap)
 from cvsd_ros.tracking import Hint, OdometryBuffer, SearchSettings, yaw_of
 
-NODE_NAME = "register_node"
-PACKAGE = "cvsd_ros"
-PARAMS_FILE_NAME = "register_node.yaml"
-RECIPE_PREFIX = "recipe."
-QUERY_QOS_CHOICES = ("auto", "sensor_data", "reliable")
-EXTRINSIC_SOURCES = ("auto", "tf", "static")
-ODOMETRY_SOURCES = ("auto", "topic", "tf", "none")
-PLACE_SEARCH_CHOICES = ("bev", "none")
-# Recipe keys exposed under their own (shorter, conventional) node parameter names.
-RECIPE_ALIASES = {"backend": "backend", "checkpoint": "cvsd.checkpoint"}
+from cvsd_ros.node_messages import (attempt_array, candidates_array, failed_attempt_array, map_odom_transform,
+                                   matrix_from_xyzrpy, pose_stamped, pose_to_matrix, pose_with_covariance,
+                                   query_header, relocalization_status, stamp_text, transform_to_matrix,
+                                   voxel_cloud)
+from cvsd_ros.node_params import (EXTRINSIC_SOURCES, NODE_NAME, NODE_PARAMETERS, ODOMETRY_SOURCES, PACKAGE,
+                                  PARAMS_FILE_NAME, PLACE_SEARCH_CHOICES, QUERY_QOS_CHOICES, RECIPE_ALIASES,
+                                  RECIPE_PARAMETERS, RECIPE_PREFIX, ParamSpec, RegisterNodeError, check_choice,
+                                  default_params_file, node_defaults, read_params_file, recipe_defaults,
+                                  recipe_values, repo_params_file, resolve_recipe_file)
 
-_BIG = 1.0e6
-
-
-class RegisterNodeError(ValueError):
-    """A parameter or start-up input (map file, recipe) is invalid; the message says which."""
-
-
-# ----------------------------------------------------------------------------- parameters
-
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """Type, description and bounds of one parameter (the default comes from elsewhere)."""
-
-    type: type
-    description: str
-    range: tuple[float, float] | None = None
-    read_only: bool = True
-    choices: tuple[str, ...] | None = None
-
-    def descriptor(self, name: str) -> ParameterDescriptor:
-        descriptor = ParameterDescriptor(name=name, description=self.description, read_only=self.read_only)
-        if self.choices:
-            descriptor.additional_constraints = f"one of: {', '.join(self.choices)}"
-        if self.range is not None and self.type is float:
-            descriptor.floating_point_range = [
-                FloatingPointRange(from_value=float(self.range[0]), to_value=float(self.range[1]), step=0.0)
-            ]
-        elif self.range is not None and self.type is int:
-            descriptor.integer_range = [IntegerRange(from_value=int(self.range[0]), to_value=int(self.range[1]), step=1)]
-        return descriptor
-
-
-NODE_PARAMETERS: dict[str, ParamSpec] = {
-    "map_frame": ParamSpec(str, "Frame of the map and of every published pose."),
-    "map_path": ParamSpec(str, "Prior map file (.pcd, .ply, KITTI .bin, .npy) loaded at start; "
-                               "empty: wait for a map on map_points."),
-    "min_confidence": ParamSpec(float, "Registrations below this confidence publish no pose (diagnostics warn).",
-                                (0.0, 1.0), read_only=False),
-    "mode": ParamSpec(str, "continuous: register every query, newest first; on_demand: register the next "
-                           "query only after a ~/relocalize call.", read_only=False, choices=MODES),
-    "query_qos": ParamSpec(str, "Reliability of query_points: auto (match the publishers as they appear: reliable "
-                                "unless one publishes best effort), sensor_data (best effort) or reliable; depth 5.",
-                           choices=QUERY_QOS_CHOICES),
-    "autostart": ParamSpec(bool, "Configure and activate at start-up (false: wait for a lifecycle manager)."),
-    "base_frame": ParamSpec(str, "Robot base frame (REP 105): ~/pose is the pose of this frame in map_frame."),
-    "odom_frame": ParamSpec(str, "Odometry frame (REP 105): map -> odom is broadcast with publish_tf."),
-    "extrinsic_source": ParamSpec(str, "Where base_frame <- cloud frame comes from: auto (TF when tf2_ros is "
-                                       "available, else base_to_sensor), tf (TF at the cloud's stamp), static "
-                                       "(base_to_sensor).", choices=EXTRINSIC_SOURCES),
-    "base_to_sensor": ParamSpec(list, "Static pose of the sensor in base_frame: [x, y, z, roll, pitch, yaw] "
-                                      "(m, rad); used with extrinsic_source static (or auto without tf2_ros)."),
-    "odometry_source": ParamSpec(str, "Odometry between fixes: auto (the odom topic while it is received, else TF "
-                                      "odom_frame -> base_frame when available), topic, tf or none.",
-                                 choices=ODOMETRY_SOURCES),
-    "publish_tf": ParamSpec(bool, "Broadcast map_frame -> odom_frame (composed with TF odom -> base at the query "
-                                  "stamp), post-dated by transform_tolerance, as nav2_amcl does."),
-    "transform_tolerance": ParamSpec(float, "[s] map -> odom is stamped this far in the future (nav2_amcl's "
-                                            "transform_tolerance).", (0.0, 10.0)),
-    "tf_publish_rate": ParamSpec(float, "[Hz] re-broadcast of the last map -> odom between fixes.", (0.1, 1000.0)),
-    "tf_timeout": ParamSpec(float, "[s] how long the worker waits for TF at a query's stamp.", (0.0, 10.0)),
-    "max_scan_age": ParamSpec(float, "[s] queries older than this (node clock - stamp) when they arrive or when their "
-                                     "turn comes are dropped and counted; 0 never drops.", (0.0, 3600.0),
-                              read_only=False),
-    "publish_initialpose": ParamSpec(bool, "Also publish accepted fixes on initialpose_out (remap it to "
-                                           "/initialpose for AMCL or a local tracker).", read_only=False),
-    "relocalize_timeout": ParamSpec(float, "[s] ~/relocalize waits this long for the next registration's outcome.",
-                                    (0.1, 3600.0), read_only=False),
-    "covariance_floor_position": ParamSpec(float, "[m] standard deviation added to x, y, z of every pose "
-                                                  "covariance (errors the inlier model cannot see).", (0.0, 100.0)),
-    "covariance_floor_rotation_deg": ParamSpec(float, "[deg] standard deviation added to roll, pitch, yaw of every "
-                                                      "pose covariance.", (0.0, 180.0)),
-    "tracking_radius": ParamSpec(float, "[m] after a fix, search submaps within this of the pose odometry predicts.",
-                                 (1e-3, _BIG)),
-    "widen_after": ParamSpec(int, "Consecutive failures before the search radius widens by widen_factor.", (1, 10**6)),
-    "widen_factor": ParamSpec(float, "Search radius multiplier per widening step (until the whole map).",
-                              (1.001, 1000.0)),
-    "gate_translation": ParamSpec(float, "[m] a fix farther than this from the odometry prediction is withheld and "
-                                         "counts as a failure.", (1e-3, _BIG)),
-    "gate_rotation_deg": ParamSpec(float, "[deg] a fix rotated more than this from the prediction is withheld.",
-                                   (1e-3, 360.0)),
-    "global_check_every": ParamSpec(int, "Accepted fixes of a track between two whole-map searches that can break a "
-                                         "wrong track (0: never).", (0, 10**6)),
-    "screen_keep": ParamSpec(int, "With more submaps in the search region than this, all are screened by descriptor "
-                                  "agreement and only this many registered (0: register every one).", (0, 10**6)),
-    "place_search": ParamSpec(str, "Global search: bev (find the places whose vertical structure fits the scan's, "
-                                   "cvsd_ros/bev_search.py, and start the fine stage there) or none (descriptor "
-                                   "screening only).", choices=PLACE_SEARCH_CHOICES),
-    "map_cache_dir": ParamSpec(str, "Directory of the on-disk map descriptor cache (keyed by map, recipe and "
-                                    "checkpoint); empty: no cache."),
-    "map_voxel_size": ParamSpec(float, "Voxel edge [m] for downsampling the map before splitting; 0 keeps all points.",
-                                (0.0, 100.0)),
-    "submap_size": ParamSpec(float, "Edge [m] of the square XY submaps a large map is split into; 0 never splits.",
-                             (0.0, _BIG)),
-    "submap_overlap": ParamSpec(float, "Overlap [m] of neighbouring submaps (less than submap_size); about the "
-                                       "diameter a scan covers.", (0.0, _BIG)),
-    "min_submap_points": ParamSpec(int, "Submaps with fewer points after downsampling are not searched.", (1, 10**9)),
-    "prior_radius": ParamSpec(float, "Smallest search radius [m] around an initialpose hint (widened to 3 sigma of "
-                                     "its covariance); submaps farther away are skipped.", (0.0, _BIG), read_only=False),
-    "diagnostics_period": ParamSpec(float, "Period [s] of /diagnostics (also published after every result).",
-                                    (0.05, 3600.0)),
-    "recipe_file": ParamSpec(str, "Partial recipe YAML whose keys replace config/cvsd_reg.yaml's as the defaults "
-                                  "of recipe.*, backend and checkpoint (e.g. fpfh_recipe.yaml); a bare name is "
-                                  "looked up beside register_node.yaml; empty = the paper's recipe."),
-    "backend": ParamSpec(str, "Descriptor backend of the registration recipe: fpfh (classical) or cvsd "
-                              "(learned); default from config/cvsd_reg.yaml."),
-    "checkpoint": ParamSpec(str, "Checkpoint (directory or .safetensors) of the cvsd backend; default from "
-                                 "config/cvsd_reg.yaml (cvsd.checkpoint)."),
-}
-
-# Descriptions and bounds of the recipe keys (cvsd_model.config.flatten names). Ranges are the
-# outer bounds a UI can offer; RegistrationConfig.validate has the final word.
-RECIPE_PARAMETERS: dict[str, ParamSpec] = {
-    "device": ParamSpec(str, "Torch device: auto, cpu, cuda or cuda:N."),
-    "seed": ParamSpec(int, "Seed of RANSAC sampling (same inputs, same result).", (0, 2**31 - 1)),
-    "min_points": ParamSpec(int, "Fewest finite points a cloud may have.", (3, 10**9)),
-    "matching.num_superpoints": ParamSpec(int, "M_inf: superpoints per cloud (farthest point sampling).", (3, 10**6)),
-    "matching.top_k": ParamSpec(int, "K_inf: correspondences kept by score s = ReLU(C) * w.", (3, 10**6)),
-    "matching.mutual": ParamSpec(bool, "Keep only mutual nearest neighbours in descriptor space."),
-    "ransac.num_hypotheses": ParamSpec(int, "N_r: three-point RANSAC hypotheses.", (1, 10**8)),
-    "ransac.inlier_threshold": ParamSpec(float, "delta_r [m]: RANSAC inlier distance.", (1e-3, 1000.0)),
-    "ransac.chunk_size": ParamSpec(int, "Hypotheses scored per batch (bounds memory, not results).", (1, 10**8)),
-    "lgr.iterations": ParamSpec(int, "N_lgr: local geometric refinement iterations.", (0, 10**5)),
-    "lgr.inlier_threshold": ParamSpec(float, "delta_lgr [m]: LGR inlier distance.", (1e-3, 1000.0)),
-    "lgr.patch_size": ParamSpec(int, "LGR on dense patches: points per matched superpoint (0: refine on "
-                                     "superpoints).", (0, 10**5)),
-    "verification.num_starts": ParamSpec(int, "Distinct RANSAC hypotheses refined by LGR; the one whose source "
-                                              "overlaps the target most wins (1: the paper's recipe).", (1, 1000)),
-    "verification.distinct_translation": ParamSpec(float, "Hypotheses closer than this [m] and than "
-                                                          "distinct_rotation_deg count as one.", (0.0, 1000.0)),
-    "verification.distinct_rotation_deg": ParamSpec(float, "Hypotheses closer than this [deg] and than "
-                                                           "distinct_translation count as one.", (0.0, 180.0)),
-    "verification.overlap_cell": ParamSpec(float, "Cell edge [m] of the source-in-target overlap score.",
-                                           (1e-3, 100.0)),
-    "matching.target_points": ParamSpec(str, "Match source superpoints against target superpoints (the paper) or "
-                                              "every dense target point (a sparse query in a dense map).",
-                                        choices=("superpoints", "dense")),
-    "coarse.estimator": ParamSpec(str, "Coarse pose: ransac (the paper's 3-point RANSAC) or consistency (pairwise "
-                                       "consistency graph, cvsd_model/coarse.py).", choices=("ransac", "consistency")),
-    "coarse.compatibility_threshold": ParamSpec(float, "[m] two correspondences are compatible when their lengths "
-                                                       "differ by less than this.", (1e-3, 100.0)),
-    "coarse.num_seeds": ParamSpec(int, "Consistency graph: consensus sets fitted.", (1, 10**6)),
-    "coarse.neighbours": ParamSpec(int, "Consistency graph: partners per seed.", (2, 10**6)),
-    "fine.enabled": ParamSpec(bool, "ICP of the query against the dense target after LGR (small_gicp); its "
-                                    "fitness multiplies the confidence."),
-    "fine.method": ParamSpec(str, "Fine stage ICP variant.", choices=("PLANE_ICP", "GICP", "ICP")),
-    "fine.max_correspondence_distance": ParamSpec(float, "[m] fine stage correspondence distance.", (1e-3, 100.0)),
-    "fine.max_iterations": ParamSpec(int, "Fine stage ICP iterations.", (1, 10**5)),
-    "fine.num_neighbors": ParamSpec(int, "Neighbours for the target's normals / covariances.", (3, 10**4)),
-    "fine.inlier_distance": ParamSpec(float, "[m] fitness radius: share of query points this close to the map.",
-                                      (1e-3, 100.0)),
-    "fine.num_threads": ParamSpec(int, "Threads of the fine stage.", (1, 1024)),
-    "fine.fitness_midpoint": ParamSpec(float, "Fitness at which the confidence factor is 0.5.", (0.0, 1.0)),
-    "fine.fitness_scale": ParamSpec(float, "Fitness scale of the confidence factor's sigmoid.", (1e-4, 10.0)),
-    "verify.enabled": ParamSpec(bool, "Pose verification (cvsd_model/verify.py): the confidence is P(pose right) "
-                                      "from agreement where the map observed, visibility contradictions and "
-                                      "degeneracy, whatever the sensors (needs fine.enabled)."),
-    "verify.max_points": ParamSpec(int, "Query points sampled for agreement and the ICP information.", (10, 10**7)),
-    "verify.max_rays": ParamSpec(int, "Query returns sampled for the visibility test.", (10, 10**8)),
-    "verify.max_map_points": ParamSpec(int, "Map points sampled for the visibility test.", (10, 10**8)),
-    "verify.max_range": ParamSpec(float, "[m] map points within this of the sensor are tested for visibility.",
-                                  (1e-3, 1e5)),
-    "verify.inlier_distance": ParamSpec(float, "[m] a query point this close to the map agrees with it.", (1e-3, 100.0)),
-    "verify.observed_radius": ParamSpec(float, "[m] a query point this close to the map lies in observed space.",
-                                        (1e-3, 1000.0)),
-    "verify.structure_cell": ParamSpec(float, "[m] XY cell of the query's structure points.", (1e-3, 100.0)),
-    "verify.structure_span": ParamSpec(float, "[m] z extent that makes a cell's points structure.", (1e-3, 100.0)),
-    "verify.ray_tolerance_deg": ParamSpec(float, "A map point within this angle of a query ray is on it.", (1e-4, 90.0)),
-    "verify.ray_tolerance_m": ParamSpec(float, "[m] ... and within this lateral distance.", (1e-4, 100.0)),
-    "verify.min_incidence": ParamSpec(float, "|cos| between ray and map normal below which a surface is grazing "
-                                             "(no evidence).", (0.0, 1.0)),
-    "verify.max_surface_variation": ParamSpec(float, "Map points above this surface variation (foliage, clutter) "
-                                                     "are no visibility evidence.", (1e-6, 0.34)),
-    "verify.free_margin": ParamSpec(float, "[m] a map point this far in front of a return was seen through.",
-                                    (1e-3, 100.0)),
-    "verify.free_margin_fraction": ParamSpec(float, "... or this share of the range, if larger.", (0.0, 1.0)),
-    "verify.cell_deg": ParamSpec(float, "[deg] direction cells of the contradicted-cell share.", (1e-3, 90.0)),
-    "verify.cell_min_points": ParamSpec(int, "Evidence a direction cell needs to count.", (1, 10**6)),
-    "verify.distinct_translation": ParamSpec(float, "[m] poses farther apart are distinct (ambiguity).", (1e-3, 1e5)),
-    "verify.distinct_rotation_deg": ParamSpec(float, "[deg] poses rotated more are distinct (ambiguity).",
-                                              (1e-3, 180.0)),
-    "verify.degenerate_constraint": ParamSpec(float, "Scale of the degeneracy factor 1 - exp(-constraint / this) "
-                                                     "(0: none).", (0.0, 1e6)),
-    "verify.num_threads": ParamSpec(int, "Threads of the verification's neighbour searches.", (1, 1024)),
-    "verify.weights.bias": ParamSpec(float, "Calibrated logistic bias of the confidence.", (-1e3, 1e3)),
-    "verify.weights.agreement": ParamSpec(float, "Calibrated weight of the observed-space agreement.", (-1e3, 1e3)),
-    "verify.weights.structure_agreement": ParamSpec(float, "Calibrated weight of the structure agreement.",
-                                                    (-1e3, 1e3)),
-    "verify.weights.contradiction": ParamSpec(float, "Calibrated weight of the seen-through share.", (-1e3, 1e3)),
-    "verify.weights.contradicted_cell_share": ParamSpec(float, "Calibrated weight of the contradicted-cell share.",
-                                                        (-1e3, 1e3)),
-    "verify.weights.log_constraint": ParamSpec(float, "Calibrated weight of log(1 + weakest constraint).",
-                                               (-1e3, 1e3)),
-    "fpfh.implementation": ParamSpec(str, "FPFH backend sampling: torch (the paper runs) or open3d (the same rule "
-                                          "in C++).", choices=("torch", "open3d")),
-    "confidence.inlier_midpoint": ParamSpec(float, "Inlier count at which confidence is 0.5.", (0.0, 1e6)),
-    "confidence.inlier_scale": ParamSpec(float, "Inlier count scale of the confidence sigmoid.", (1e-3, 1e6)),
-    "fpfh.voxel_size": ParamSpec(float, "FPFH backend: voxel edge [m] before normals and features.", (1e-3, 100.0)),
-    "fpfh.normal_radius": ParamSpec(float, "FPFH backend: normal estimation radius [m].", (1e-3, 1000.0)),
-    "fpfh.normal_max_nn": ParamSpec(int, "FPFH backend: neighbours for normals.", (1, 10**5)),
-    "fpfh.feature_radius": ParamSpec(float, "FPFH backend: feature radius [m].", (1e-3, 1000.0)),
-    "fpfh.feature_max_nn": ParamSpec(int, "FPFH backend: neighbours for features.", (1, 10**5)),
-    "fpfh.max_range": ParamSpec(float, "FPFH backend: drop points farther than this [m]; 0 keeps all.", (0.0, 1e6)),
-    "cvsd.voxel_size": ParamSpec(float, "cvsd backend: student voxel edge [m].", (1e-3, 100.0)),
-    "cvsd.intensity_rule": ParamSpec(str, "cvsd backend: intensity normalisation (checkpoint: as trained; "
-                                          "auto: by the cloud's maximum; scale; zero).",
-                                     choices=INTENSITY_RULE_CHOICES),
-    "cvsd.intensity_scale": ParamSpec(float, "cvsd backend: divisor of the 'scale' intensity rule.", (1e-6, 1e9)),
-    "cvsd.precision": ParamSpec(str, "cvsd backend: auto, float32 or bfloat16.",
-                                choices=PRECISION_CHOICES),
-}
-
-
-def repo_params_file() -> Path:
-    """config/register_node.yaml beside the package sources (a source checkout)."""
-    return Path(__file__).resolve().parents[1] / "config" / PARAMS_FILE_NAME
-
-
-def default_params_file() -> Path:
-    """The node's defaults file: the source checkout's, else the installed share/cvsd_ros copy."""
-    candidate = repo_params_file()
-    if candidate.is_file():
-        return candidate
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-
-        try:
-            installed = Path(get_package_share_directory(PACKAGE)) / "config" / PARAMS_FILE_NAME
-        except PackageNotFoundError:
-            installed = None
-    except ImportError:
-        installed = None
-    if installed is not None and installed.is_file():
-        return installed
-    raise RegisterNodeError(
-        f"cannot find {PARAMS_FILE_NAME}: not at {candidate} and cvsd_ros is not in the ament index "
-        "(source the install's setup script or run from the repository)"
-    )
-
-
-def read_params_file(path: Path, node_name: str = NODE_NAME) -> dict[str, Any]:
-    """{dotted name: value} of `node_name: ros__parameters:` in a ROS 2 parameters file."""
-    try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
-        raise RegisterNodeError(f"cannot read parameters file {path}: {exc}") from exc
-    section = data.get(node_name, {}) if isinstance(data, dict) else {}
-    params = section.get("ros__parameters") if isinstance(section, dict) else None
-    if not isinstance(params, dict):
-        raise RegisterNodeError(f"{path}: no '{node_name}: ros__parameters:' mapping")
-
-    def walk(mapping: dict, prefix: str) -> dict[str, Any]:
-        out = {}
-        for key, value in mapping.items():
-            if isinstance(value, dict):
-                out.update(walk(value, f"{prefix}{key}."))
-            else:
-                out[f"{prefix}{key}"] = value
-        return out
-
-    return walk(params, "")
-
-
-def resolve_recipe_file(name: str) -> Path | None:
-    """'' -> None; an existing path as given; a bare name beside the node's defaults file
-    (share/cvsd_ros/config once installed, so `recipe_file: fpfh_recipe.yaml` works anywhere)."""
-    if not name:
-        return None
-    path = Path(name).expanduser()
-    if path.is_file():
-        return path
-    beside = default_params_file().parent / name
-    if not path.is_absolute() and beside.is_file():
-        return beside
-    raise RegisterNodeError(f"parameter 'recipe_file': no recipe file {name!r} "
-                            f"(looked at {path.resolve()} and {beside})")
-
-
-def recipe_values(recipe_file: Path | None = None) -> dict[str, Any]:
-    """The recipe flattened (config/cvsd_reg.yaml, then `recipe_file`); a bad file is a RegisterNodeError."""
-    try:
-        return flatten(load_config(recipe_file))
-    except (ConfigError, OSError) as exc:
-        raise RegisterNodeError(f"parameter 'recipe_file': {exc}") from exc
-
-
-def recipe_defaults(recipe: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The recipe.* parameters: `recipe` (default: the paper's, `recipe_values()`) minus the keys
-    the node aliases (backend, checkpoint)."""
-    values = recipe_values() if recipe is None else recipe
-    return {key: value for key, value in values.items() if key not in RECIPE_ALIASES.values()}
-
-
-def node_defaults(from_file: dict[str, Any], recipe: dict[str, Any], source: Path) -> dict[str, Any]:
-    """Defaults of every node-level parameter: `from_file` (register_node.yaml, read from
-    `source`), and for backend/checkpoint the recipe's values unless that file sets them."""
-    defaults = {name: recipe[key] for name, key in RECIPE_ALIASES.items()}
-    for name in NODE_PARAMETERS:
-        if name in from_file:
-            defaults[name] = from_file[name]
-        elif name not in defaults:
-            raise RegisterNodeError(f"{source}: no default for parameter {name!r}")
-    return defaults
-
-
-def _check_choice(name: str, value: str, choices) -> None:
-    if value not in choices:
-        raise RegisterNodeError(f"parameter {name!r} must be one of {', '.join(choices)}; got {value!r}")
-
-
-# ----------------------------------------------------------------------------- messages
-
-
-def _pose_fields(T: np.ndarray, pose) -> None:
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
-    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = float(x), float(y), float(z), float(w)
-
-
-def _stamp_text(stamp: Any) -> str:
-    """'sec.nanosec' of a builtin_interfaces/Time ('' for none): names the query a result is for."""
-    if stamp is None or not hasattr(stamp, "sec"):
-        return ""
-    return f"{stamp.sec}.{stamp.nanosec:09d}"
-
-
-def _key_values(values: dict[str, Any]) -> list[KeyValue]:
-    def text(v: Any) -> str:
-        if isinstance(v, float):
-            return "nan" if math.isnan(v) else f"{v:.6g}"
-        return str(v)
-
-    return [KeyValue(key=k, value=text(v)) for k, v in values.items()]
+__all__ = ["RegisterNode", "RegisterNodeError", "NODE_PARAMETERS", "RECIPE_PARAMETERS", "ParamSpec", "main",
+           "recipe_defaults", "read_params_file", "default_params_file", "repo_params_file", "resolve_recipe_file",
+           "recipe_values", "node_defaults", "pose_to_matrix", "transform_to_matrix", "matrix_from_xyzrpy",
+           "tf2_ros_module", "NODE_NAME", "PACKAGE", "PARAMS_FILE_NAME", "RECIPE_PREFIX", "RECIPE_ALIASES",
+           "QUERY_QOS_CHOICES", "EXTRINSIC_SOURCES", "ODOMETRY_SOURCES", "PLACE_SEARCH_CHOICES"]
 
 
 # ----------------------------------------------------------------------------- frames
@@ -451,39 +125,6 @@ def tf2_ros_module():
     except ImportError as exc:
         return None, (f"tf2_ros is not importable ({exc}); install ros-jazzy-tf2-ros, or run scripts/bootstrap.sh "
                       "and source .ros/install/setup.bash where ROS comes from wheels")
-
-
-def matrix_from_xyzrpy(values) -> np.ndarray:
-    values = [float(v) for v in values]
-    if len(values) != 6 or not all(math.isfinite(v) for v in values):
-        raise RegisterNodeError(f"parameter 'base_to_sensor' must be 6 finite numbers [x, y, z, roll, pitch, yaw], "
-                                f"got {values}")
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", values[3:]).as_matrix()
-    T[:3, 3] = values[:3]
-    return T
-
-
-def transform_to_matrix(transform) -> np.ndarray:
-    """geometry_msgs/Transform -> 4 x 4."""
-    T = np.eye(4)
-    q = transform.rotation
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    T[:3, 3] = [transform.translation.x, transform.translation.y, transform.translation.z]
-    return T
-
-
-def pose_to_matrix(pose) -> np.ndarray:
-    """geometry_msgs/Pose -> 4 x 4 (a zero quaternion is an error, not the identity)."""
-    q = pose.orientation
-    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-    position = np.array([pose.position.x, pose.position.y, pose.position.z], dtype=np.float64)
-    if not (np.isfinite(quat).all() and np.isfinite(position).all()) or np.linalg.norm(quat) < 1e-6:
-        raise ValueError("pose is not finite or its quaternion is zero")
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(quat / np.linalg.norm(quat)).as_matrix()
-    T[:3, 3] = position
-    return T
 
 
 # ----------------------------------------------------------------------------- node
@@ -515,7 +156,7 @@ class RegisterNode(LifecycleNode):
         self._diagnostics_lock = threading.Lock()
         self._subscriptions_active: list = []
         self._tf_buffer = self._tf_listener = self._tf_broadcaster = None
-        self.diagnostics_pub = None
+        self.diagnostics_pub = self.map_cloud_pub = self.aligned_points_pub = None
         try:
             self._declare_parameters(params_file)
             self._check_parameters()
@@ -554,8 +195,10 @@ class RegisterNode(LifecycleNode):
             f"active: query '{self.query_sub.topic_name}' ({self._query_reliability}), map '{self.map_sub.topic_name}', "
             f"hints '{self.initialpose_sub.topic_name}', odometry {self.odometry_source}, "
             f"extrinsic {self.extrinsic_source}, publish_tf {self.publish_tf}")
+        result = super().on_activate(state)   # activates the lifecycle publishers
+        self._publish_map_cloud()             # a map described at configure (map_path)
         self.publish_diagnostics()
-        return super().on_activate(state)
+        return result
 
     def on_deactivate(self, state) -> TransitionCallbackReturn:
         self._deactivate()
@@ -570,6 +213,7 @@ class RegisterNode(LifecycleNode):
     def on_shutdown(self, state) -> TransitionCallbackReturn:
         self._deactivate()
         self._teardown()
+        self.get_logger().info(f"shut down from '{state.label}'")
         return TransitionCallbackReturn.SUCCESS
 
     def lifecycle_state(self) -> str:
@@ -579,11 +223,11 @@ class RegisterNode(LifecycleNode):
 
     def _check_parameters(self) -> None:
         """Everything about the parameters that can be checked without building anything."""
-        _check_choice("mode", self._value("mode"), MODES)
-        _check_choice("query_qos", self._value("query_qos"), QUERY_QOS_CHOICES)
-        _check_choice("extrinsic_source", self._value("extrinsic_source"), EXTRINSIC_SOURCES)
-        _check_choice("odometry_source", self._value("odometry_source"), ODOMETRY_SOURCES)
-        _check_choice("place_search", self._value("place_search"), PLACE_SEARCH_CHOICES)
+        check_choice("mode", self._value("mode"), MODES)
+        check_choice("query_qos", self._value("query_qos"), QUERY_QOS_CHOICES)
+        check_choice("extrinsic_source", self._value("extrinsic_source"), EXTRINSIC_SOURCES)
+        check_choice("odometry_source", self._value("odometry_source"), ODOMETRY_SOURCES)
+        check_choice("place_search", self._value("place_search"), PLACE_SEARCH_CHOICES)
         self.T_base_sensor_static = matrix_from_xyzrpy(self._value("base_to_sensor"))
         for name in ("map_frame", "odom_frame", "base_frame"):
             if not self._value(name) or self._value(name).startswith("/"):
@@ -618,7 +262,9 @@ class RegisterNode(LifecycleNode):
         if tf2 is None and needs:
             raise RegisterNodeError(f"{', '.join(needs)} need TF, but {why}. "
                                     "Without TF set extrinsic_source: static (base_to_sensor) and publish_tf: false.")
-        self.extrinsic_source = extrinsic if extrinsic != "auto" else ("tf" if tf2 is not None else "static")
+        # auto keeps TF and base_to_sensor both: TF where it resolves the cloud's frame, else the
+        # parameter (a bare LiDAR topic with no TF tree still gets a pose).
+        self.extrinsic_source = extrinsic if not (extrinsic == "auto" and tf2 is None) else "static"
         if tf2 is None and extrinsic == "auto":
             self.get_logger().warning(f"{why}: using the static base_to_sensor extrinsic")
         self.odometry_source = odometry if not (odometry == "auto" and tf2 is None) else "topic"
@@ -645,6 +291,7 @@ class RegisterNode(LifecycleNode):
         self._last_map_odom: np.ndarray | None = None
         self._last_initialpose_out: tuple | None = None
         self._odometry_used = "none"
+        self._extrinsic_used: dict[str, str] = {}     # cloud frame -> tf | base_to_sensor (auto)
         self.odometry = OdometryBuffer()
         self._odom_received_at = -math.inf
 
@@ -671,13 +318,17 @@ class RegisterNode(LifecycleNode):
         self.attempts_pub = self.create_lifecycle_publisher(DiagnosticArray, "~/attempts", 10)
         self.candidates_pub = self.create_lifecycle_publisher(PoseArray, "~/candidates", latched)
         self.initialpose_out_pub = self.create_lifecycle_publisher(PoseWithCovarianceStamped, "initialpose_out", 1)
+        # What RViz shows: the last accepted scan in the map, and the map (transient local: a late
+        # RViz still gets both).
+        self.aligned_points_pub = self.create_lifecycle_publisher(PointCloud2, "~/aligned_points", latched)
+        self.map_cloud_pub = self.create_lifecycle_publisher(PointCloud2, "~/map_cloud", latched)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # Diagnostics and the QoS check run on the steady clock: with use_sim_time a paused or
         # finished bag stops ROS time, and a node that stops reporting looks dead.
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.diagnostics_timer = self.create_timer(self._value("diagnostics_period"), self.publish_diagnostics,
                                                    clock=self._steady)
-        if self._tf2 is not None and (self.extrinsic_source == "tf" or self.odometry_source in ("tf", "auto")
+        if self._tf2 is not None and (self.extrinsic_source in ("tf", "auto") or self.odometry_source in ("tf", "auto")
                                       or self.publish_tf):
             self._tf_buffer = self._tf2.Buffer(node=self)
             # The node's own executor feeds the buffer; the worker thread waits on it (tf_timeout).
@@ -711,7 +362,7 @@ class RegisterNode(LifecycleNode):
             self.relocalizer.stop()
             self.relocalizer = None
         for name in ("pose_pub", "pose_cov_pub", "confidence_pub", "attempts_pub", "candidates_pub",
-                     "initialpose_out_pub"):
+                     "initialpose_out_pub", "aligned_points_pub", "map_cloud_pub"):
             publisher = getattr(self, name, None)
             if publisher is not None:
                 self.destroy_lifecycle_publisher(publisher)
@@ -874,13 +525,39 @@ class RegisterNode(LifecycleNode):
     def _resolve_frames(self, job: QueryJob) -> QueryJob:
         if self.extrinsic_source == "static" or job.frame_id in ("", self.base_frame):
             job.T_base_sensor = self.T_base_sensor_static if self.extrinsic_source == "static" else np.eye(4)
-        else:
+        elif self.extrinsic_source == "tf":
             try:
                 job.T_base_sensor = self._lookup(self.base_frame, job.frame_id, job.stamp)
             except Exception as exc:  # tf2 LookupException / ExtrapolationException / ConnectivityException
                 raise FrameError(f"no transform {self.base_frame} <- {job.frame_id} at the query's stamp: {exc}") from exc
+        else:
+            job.T_base_sensor = self._auto_extrinsic(job)
         job.T_odom_base, self._odometry_used = self._odometry_at(job.stamp)
         return job
+
+    def _auto_extrinsic(self, job: QueryJob) -> np.ndarray:
+        """extrinsic_source auto: TF base <- cloud frame when TF has that transform at all (then at
+        the cloud's stamp, within tf_timeout), else base_to_sensor, with one WARN per frame; back
+        to TF as soon as it resolves (robot_state_publisher started late)."""
+        frame = job.frame_id
+        if self._tf_buffer is not None and self._tf_buffer.can_transform(self.base_frame, frame, Time()):
+            try:
+                T = self._lookup(self.base_frame, frame, job.stamp)
+            except Exception:
+                T = None  # known but not at this stamp (yet): the parameter, this once
+            if T is not None:
+                if self._extrinsic_used.get(frame) == "base_to_sensor":
+                    self.get_logger().info(f"TF {self.base_frame} <- {frame} is available now: using it")
+                self._extrinsic_used[frame] = "tf"
+                return T
+        if self._extrinsic_used.get(frame) != "base_to_sensor":
+            self.get_logger().warning(
+                f"no TF {self.base_frame} <- {frame} (within tf_timeout {self._value('tf_timeout')} s): using the "
+                f"parameter base_to_sensor {list(self._value('base_to_sensor'))} (identity unless set). Publish the "
+                f"sensor's TF (robot_state_publisher) or set base_to_sensor to the pose of '{frame}' in "
+                f"'{self.base_frame}'; extrinsic_source: tf requires TF.")
+        self._extrinsic_used[frame] = "base_to_sensor"
+        return self.T_base_sensor_static
 
     def _odometry_at(self, stamp) -> tuple[Optional[np.ndarray], str]:
         source = self.odometry_source
@@ -1004,7 +681,7 @@ class RegisterNode(LifecycleNode):
         response.message = (f"{loc.verdict}: {self.base_frame} at ({T[0, 3]:.2f}, {T[1, 3]:.2f}, {T[2, 3]:.2f}) m, "
                             f"yaw {math.degrees(yaw_of(T)):.1f} deg in {self.map_frame}, confidence "
                             f"{loc.confidence:.3f} (min_confidence {self.relocalizer.min_confidence:.3f}), "
-                            f"query stamp {_stamp_text(loc.job.stamp)}")
+                            f"query stamp {stamp_text(loc.job.stamp)}")
         return response
 
     # -- outputs (worker thread) ------------------------------------------------------------
@@ -1015,31 +692,30 @@ class RegisterNode(LifecycleNode):
         return not self.context.ok()
 
     def _query_header(self, loc: Localization) -> Header:
-        header = Header(frame_id=self.map_frame)
-        if loc.job.stamp is not None and hasattr(loc.job.stamp, "sec"):
-            header.stamp = loc.job.stamp
-        return header
+        return query_header(loc.job.stamp, self.map_frame)
 
     def _publish_localization(self, loc: Localization) -> None:
         if self._shutting_down() or self.pose_pub is None:
             return
         header = self._query_header(loc)
         self.confidence_pub.publish(Float32(data=float(loc.confidence)))
-        self.attempts_pub.publish(self._attempt_message(loc))
-        candidates = PoseArray(header=header)
-        for candidate in loc.candidates:
-            pose = Pose()
-            _pose_fields(candidate.T_map_base, pose)
-            candidates.poses.append(pose)
-        self.candidates_pub.publish(candidates)
+        self.attempts_pub.publish(attempt_array(loc, self.get_name(), self.map_frame))
+        self.candidates_pub.publish(candidates_array(loc.candidates, header))
         if loc.accepted:
-            stamped = PoseStamped(header=header)
-            _pose_fields(loc.T_map_base, stamped.pose)
-            with_cov = PoseWithCovarianceStamped(header=header)
-            with_cov.pose.pose = stamped.pose
-            with_cov.pose.covariance = [float(v) for v in np.asarray(loc.covariance, dtype=np.float64).reshape(36)]
-            self.pose_pub.publish(stamped)
+            with_cov = pose_with_covariance(loc.T_map_base, loc.covariance, header)
+            # Latency to the pose, recorded as it goes out: diagnostics sent after a subscriber
+            # has this pose carry its latency (the RViz cloud below takes a while to build).
+            latency = time.monotonic() - loc.job.received_at
+            with self._lock:
+                self._latency_last = latency
+                self._latency_sum += latency
+                self._latency_count += 1
+                self._latency_max = max(self._latency_max, latency)
+            self.pose_pub.publish(pose_stamped(loc.T_map_base, header))
             self.pose_cov_pub.publish(with_cov)
+            # The scan moved by its pose (T_map_sensor): it lies on the map where the pose is right.
+            self.aligned_points_pub.publish(voxel_cloud(loc.job.points, loc.transform,
+                                                        self._value("aligned_points_voxel"), header))
             if self._value("publish_initialpose"):
                 self._last_initialpose_out = (header.stamp.sec, header.stamp.nanosec,
                                               *np.round(loc.T_map_base[:3, 3], 6))
@@ -1051,12 +727,6 @@ class RegisterNode(LifecycleNode):
             elif self.publish_tf:
                 self.get_logger().warning(f"no {self.odom_frame} -> {self.base_frame} at the query's stamp: "
                                           f"map -> odom not updated", throttle_duration_sec=5.0)
-            latency = time.monotonic() - loc.job.received_at
-            with self._lock:
-                self._latency_last = latency
-                self._latency_sum += latency
-                self._latency_count += 1
-                self._latency_max = max(self._latency_max, latency)
         elif loc.verdict == "inconsistent":
             self.get_logger().warning(
                 f"confidence {loc.confidence:.3f} but {loc.search.reason} search disagrees with the odometry "
@@ -1068,39 +738,12 @@ class RegisterNode(LifecycleNode):
                 f"{why}: no pose published", throttle_duration_sec=2.0)
         self.publish_diagnostics()
 
-    def _attempt_message(self, loc: Localization) -> DiagnosticArray:
-        """Every registration, accepted or not, under the query's own header."""
-        array = DiagnosticArray()
-        array.header.stamp = self._query_header(loc).stamp
-        array.header.frame_id = loc.job.frame_id
-        level = DiagnosticStatus.OK if loc.accepted else DiagnosticStatus.WARN
-        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: attempt", hardware_id=self.map_frame,
-                                  message=loc.verdict)
-        T = loc.T_map_base
-        status.values = _key_values({
-            "accepted": loc.accepted, "verdict": loc.verdict, "confidence": loc.confidence,
-            "inliers": loc.num_inliers, "x": T[0, 3], "y": T[1, 3], "z": T[2, 3], "yaw_deg": math.degrees(yaw_of(T)),
-            "reasons": "; ".join(loc.reasons) or "none",
-            "search": loc.search.reason, "submaps_searched": loc.submaps_searched,
-            "submaps_screened": loc.submaps_screened, "registration_ms": loc.registration_seconds * 1e3,
-            "candidate_confidences": ", ".join(f"{c.confidence:.3f}" for c in loc.candidates),
-        })
-        array.status = [status]
-        return array
-
     def _broadcast_map_odom(self, T_map_odom: np.ndarray, stamp) -> None:
         if self._tf_broadcaster is None:
             return
-        stamped = TransformStamped()
-        stamped.header.frame_id, stamped.child_frame_id = self.map_frame, self.odom_frame
         when = Time.from_msg(stamp) if stamp is not None else self.get_clock().now()
-        stamped.header.stamp = (when + Duration(seconds=self._value("transform_tolerance"))).to_msg()
-        stamped.transform.translation.x, stamped.transform.translation.y, stamped.transform.translation.z = \
-            (float(v) for v in T_map_odom[:3, 3])
-        x, y, z, w = Rotation.from_matrix(T_map_odom[:3, :3]).as_quat()
-        stamped.transform.rotation.x, stamped.transform.rotation.y = float(x), float(y)
-        stamped.transform.rotation.z, stamped.transform.rotation.w = float(z), float(w)
-        self._tf_broadcaster.sendTransform(stamped)
+        post_dated = (when + Duration(seconds=self._value("transform_tolerance"))).to_msg()
+        self._tf_broadcaster.sendTransform(map_odom_transform(T_map_odom, self.map_frame, self.odom_frame, post_dated))
 
     def _rebroadcast_map_odom(self) -> None:
         # nav2 looks map -> base_link up at the newest odom stamp: the last fix's map -> odom
@@ -1118,22 +761,24 @@ class RegisterNode(LifecycleNode):
             f"map ready: {prepared.num_input_points} points -> {prepared.num_points} after downsampling, "
             f"{len(prepared.submaps)} submap(s) {how} {prepared.describe_seconds:.1f} s"
             + (")" if self.relocalizer.last_map_from_cache else ""))
+        if self.lifecycle_state() == "active":
+            self._publish_map_cloud()
         self.publish_diagnostics()
+
+    def _publish_map_cloud(self) -> None:
+        """~/map_cloud: the map the search uses, voxelised (transient local, so RViz gets it late)."""
+        if self.map_cloud_pub is None or self.relocalizer is None or self.relocalizer.map is None:
+            return
+        header = Header(frame_id=self.map_frame, stamp=self.get_clock().now().to_msg())
+        self.map_cloud_pub.publish(voxel_cloud(self.relocalizer.map_points(), None, self._value("map_cloud_voxel"),
+                                               header))
 
     def _on_worker_error(self, stage: str, message: str, job: Any) -> None:
         if self._shutting_down():
             return
         self.get_logger().error(f"{stage} failed: {message}", throttle_duration_sec=2.0)
         if stage == "registration" and isinstance(job, QueryJob) and self.attempts_pub is not None:
-            array = DiagnosticArray()
-            if job.stamp is not None and hasattr(job.stamp, "sec"):
-                array.header.stamp = job.stamp
-            array.header.frame_id = job.frame_id
-            status = DiagnosticStatus(level=DiagnosticStatus.ERROR, name=f"{self.get_name()}: attempt",
-                                      hardware_id=self.map_frame, message=message)
-            status.values = _key_values({"accepted": False, "verdict": "failed", "confidence": float("nan")})
-            array.status = [status]
-            self.attempts_pub.publish(array)
+            self.attempts_pub.publish(failed_attempt_array(job, message, self.get_name(), self.map_frame))
         self.publish_diagnostics()
 
     def latency_stats(self) -> dict[str, float]:
@@ -1145,93 +790,24 @@ class RegisterNode(LifecycleNode):
         """One status summarising the node (also what the tests read)."""
         lifecycle = self.lifecycle_state()
         if self.relocalizer is None:
-            return DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"{self.get_name()}: relocalization",
-                                    message=f"lifecycle state {lifecycle}", hardware_id=self._value("map_frame"),
-                                    values=_key_values({"lifecycle": lifecycle}))
-        stats = self.relocalizer.stats()
-        latency = self.latency_stats()
+            return relocalization_status(self.get_name(), self._value("map_frame"), lifecycle)
         with self._lock:
             bad_text, bad_at = self._last_bad_input, self._last_bad_input_at
         recent_bad = time.monotonic() - bad_at < max(self._value("diagnostics_period"), 1.0) * 2
-        level, message = DiagnosticStatus.OK, ""
-        state = stats.state
-        query_topic = self.query_sub.topic_name if getattr(self, "query_sub", None) else "query_points"
-        map_topic = self.map_sub.topic_name if getattr(self, "map_sub", None) else "map_points"
-        if lifecycle != "active":
-            level, message = DiagnosticStatus.WARN, f"lifecycle state {lifecycle}: not registering"
-        elif state == "waiting_for_map":
-            level = DiagnosticStatus.ERROR if stats.map_errors else DiagnosticStatus.WARN
-            message = f"waiting for a map on '{map_topic}' or map_path"
-            if stats.map_errors:
-                message += f"; {stats.last_error}"
-        elif state == "describing_map":
-            level, message = DiagnosticStatus.WARN, "describing the map"
-        elif state == "waiting_for_query":
-            message = f"map ready, waiting for queries on '{query_topic}'"
-            if self.relocalizer.mode == "on_demand":
-                message += " (on_demand: call ~/relocalize)"
-        elif state == "localized":
-            message = (f"localized: confidence {stats.last_confidence:.3f}, {stats.last_inliers} inliers, "
-                       f"latency {latency['last'] * 1e3:.0f} ms")
-        elif state == "low_confidence":
-            level = DiagnosticStatus.WARN
-            message = (f"confidence {stats.last_confidence:.3f} below min_confidence "
-                       f"{self.relocalizer.min_confidence:.3f}: no pose published")
-        elif state == "inconsistent":
-            level = DiagnosticStatus.WARN
-            message = f"confident fix against the odometry prediction: withheld, searching {stats.last_search}"
-        elif state == "registration_failed":
-            level, message = DiagnosticStatus.WARN, stats.last_error
-        if recent_bad:
-            level = max(level, DiagnosticStatus.WARN)
-            message = f"{message}; {bad_text}" if message else bad_text
-        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: relocalization",
-                                  message=message, hardware_id=self.map_frame)
-        status.values = _key_values({
-            "state": state,
-            "lifecycle": lifecycle,
-            "mode": self.relocalizer.mode,
-            "confidence": stats.last_confidence,
-            "min_confidence": self.relocalizer.min_confidence,
-            "inliers": stats.last_inliers,
-            "candidate_confidences": ", ".join(f"{c:.3f}" for c in stats.last_candidates),
-            "latency_ms": latency["last"] * 1e3,
-            "latency_mean_ms": latency["mean"] * 1e3,
-            "latency_max_ms": latency["max"] * 1e3,
-            "registration_ms": stats.last_registration_seconds * 1e3,
-            "last_query_stamp": _stamp_text(stats.last_query_stamp),
-            "worker_busy": stats.busy,
-            "query_reliability": getattr(self, "_query_reliability", ""),
-            "extrinsic_source": self.extrinsic_source,
-            "odometry": self._odometry_used,
-            **{k: v for k, v in self.relocalizer.policy.snapshot().items()},
-            "last_search": stats.last_search,
-            "submaps_searched": stats.last_submaps_searched,
-            "submaps_screened": stats.last_submaps_screened,
-            "map_input_points": stats.map_input_points,
-            "map_points": stats.map_points,
-            "map_submaps": stats.map_submaps,
-            "map_describe_s": stats.map_describe_seconds,
-            "map_describing": stats.map_describing,
-            "map_cache_hits": stats.map_cache_hits,
-            "queries_received": stats.queries_received,
-            "queries_registered": stats.queries_registered,
-            "queries_dropped": stats.queries_dropped,
-            "queries_ignored": stats.queries_ignored,
-            "queries_stale": stats.queries_stale,
-            "queries_pending": stats.pending_queries,
-            "poses_published": stats.poses_accepted,
-            "poses_rejected": stats.poses_rejected,
-            "poses_inconsistent": stats.poses_inconsistent,
-            "registration_errors": stats.registration_errors,
-            "frame_errors": stats.frame_errors,
-            "bad_messages": stats.bad_messages,
-            "map_errors": stats.map_errors,
-            "last_error": stats.last_error,
-            # cvsd backend: precision, precision_requested, precision_reason (cvsd_model.precision)
-            **getattr(self.registrator, "diagnostics", {}),
-        })
-        return status
+        extrinsic = self.extrinsic_source
+        if extrinsic == "auto":
+            used = sorted(set(self._extrinsic_used.values()))
+            extrinsic = f"auto ({', '.join(used) or 'no query yet'})"
+        return relocalization_status(
+            self.get_name(), self.map_frame, lifecycle, self.relocalizer.stats(), mode=self.relocalizer.mode,
+            min_confidence=self.relocalizer.min_confidence, latency=self.latency_stats(),
+            query_topic=self.query_sub.topic_name if getattr(self, "query_sub", None) else "query_points",
+            map_topic=self.map_sub.topic_name if getattr(self, "map_sub", None) else "map_points",
+            bad_input=bad_text if recent_bad else "",
+            values={"query_reliability": getattr(self, "_query_reliability", ""), "extrinsic_source": extrinsic,
+                    "odometry": self._odometry_used, **self.relocalizer.policy.snapshot(),
+                    # cvsd backend: precision, precision_requested, precision_reason (cvsd_model.precision)
+                    **getattr(self.registrator, "diagnostics", {})})
 
     def publish_diagnostics(self) -> None:
         if self.diagnostics_pub is None or self._shutting_down():
@@ -1254,35 +830,82 @@ class RegisterNode(LifecycleNode):
         super().destroy_node()
 
 
+class _StopSignals:
+    """SIGINT / SIGTERM handling of `main`: a stop request ends the spin loop, and the node goes
+    through its lifecycle shutdown while the context is still valid (rclpy's own handler would
+    shut the context down first, and a second SIGINT from `ros2 launch` then killed the process:
+    `process has died [exit code -2]`). A signal while the node is being built (a map being
+    described) aborts the build; one while stopping, up to the process's exit, is only logged
+    (the handlers stay installed: launch's forwarded SIGINT often lands after `main` returns)."""
+
+    def __init__(self):
+        self.requested: str | None = None
+        self.building = True
+        self.stopping = False
+
+    def install(self) -> None:
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+
+        name = signal.Signals(signum).name
+        if self.stopping:
+            # ros2 launch forwards the terminal's SIGINT, so a second one is the rule, not a
+            # user's hurry: the shutdown in progress finishes (launch escalates if it hangs).
+            try:
+                rclpy.logging.get_logger(NODE_NAME).info(f"{name} while stopping: already stopping")
+            except Exception:  # logging is finalised at interpreter exit
+                pass
+            return
+        self.requested = name
+        if self.building:
+            raise KeyboardInterrupt(name)
+
+
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
+    from rclpy.signals import SignalHandlerOptions
+
+    stop = _StopSignals()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop.install()
+    logger = rclpy.logging.get_logger(NODE_NAME)
     node = None
     try:
         node = RegisterNode()
     except RegisterNodeError as exc:
-        rclpy.logging.get_logger(NODE_NAME).fatal(str(exc))
+        logger.fatal(str(exc))
         rclpy.try_shutdown()
         return 2
+    except KeyboardInterrupt:
+        stop.stopping = True
+        logger.info(f"{stop.requested or 'SIGINT'} while starting: stopped")
+        rclpy.try_shutdown()
+        return 0
+    stop.building = False
     # Two threads: a ~/relocalize call waits for a registration while queries keep arriving.
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        # Short waits, so a signal (handled between waits) ends the loop within 0.2 s.
+        while stop.requested is None and rclpy.ok():
+            executor.spin_once(timeout_sec=0.2)
+    except ExternalShutdownException:
         pass
-    except RuntimeError:
-        # SIGINT shuts the context down under a running executor; if that lands inside a
-        # subscription's take, the binding raises a bare RuntimeError instead of the shutdown
-        # exception (seen ~1 in 8 test runs). A stop in progress is not a crash.
-        if rclpy.ok():
-            raise
     finally:
+        stop.stopping = True
+        if stop.requested:
+            logger.info(f"{stop.requested}: shutting down from state '{node.lifecycle_state()}'")
         try:
+            if rclpy.ok() and node.lifecycle_state() in ("unconfigured", "inactive", "active"):
+                node.trigger_shutdown()   # on_shutdown: subscriptions, workers, publishers
             executor.shutdown()
             node.destroy_node()
+        finally:
             rclpy.try_shutdown()
-        except KeyboardInterrupt:  # a second Ctrl-C while stopping: stop anyway
-            pass
     return 0
 
 

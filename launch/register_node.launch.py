@@ -21,16 +21,22 @@ Arguments (`ros2 launch cvsd_ros register_node.launch.py --show-args`):
                      line cannot pass an empty value) leaves the environment as it is.
                      Publishers of large clouds on this host need the same profile for
                      best-effort delivery.
+    rviz             true: also start rviz2 with the installed rviz/cvsd_ros.rviz (fixed frame map,
+                     the map cloud, the aligned scan, the pose with covariance, the candidates),
+                     its topics rewritten to the node's namespace and name; where rviz2 is not
+                     installed, one line says so and the node starts alone.
 """
 from __future__ import annotations
 
+import shutil
+import tempfile
 from pathlib import Path
 
 import yaml
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, GroupAction, OpaqueFunction, SetEnvironmentVariable
+from launch.actions import DeclareLaunchArgument, GroupAction, LogInfo, OpaqueFunction, SetEnvironmentVariable
 from launch.substitutions import EnvironmentVariable, LaunchConfiguration, PathJoinSubstitution
-from launch_ros.actions import LifecycleNode
+from launch_ros.actions import LifecycleNode, Node
 from launch_ros.substitutions import FindPackageShare
 
 PACKAGE = "cvsd_ros"
@@ -75,7 +81,24 @@ def _node(context):
         output="screen", parameters=[parameters],
         remappings=[(topic, LaunchConfiguration(topic)) for topic in INPUTS]))
     # Scoped: the profile variables reach this node only, not the rest of an including launch.
-    return [GroupAction(actions, scoped=True, forwarding=True)]
+    out = [GroupAction(actions, scoped=True, forwarding=True)]
+    if get("rviz").lower() == "true":
+        out.append(_rviz(get("rviz_config"), namespace, name))
+    return out
+
+
+def rviz_config_for(config: str, namespace: str, name: str) -> str:
+    """The RViz config's text with the node's topics (/register_node/...) moved to /namespace/name/."""
+    prefix = "/" + "/".join(part for part in (namespace.strip("/"), name) if part) + "/"
+    return Path(config).read_text().replace("/register_node/", prefix)
+
+
+def _rviz(config: str, namespace: str, name: str):
+    if shutil.which("rviz2") is None:
+        return LogInfo(msg="rviz:=true but rviz2 is not installed (apt install ros-jazzy-rviz2): starting the node alone")
+    view = Path(tempfile.mkdtemp(prefix="cvsd_ros_rviz_")) / "cvsd_ros.rviz"
+    view.write_text(rviz_config_for(config, namespace, name))
+    return Node(package="rviz2", executable="rviz2", name="rviz2", arguments=["-d", str(view)], output="screen")
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -96,5 +119,8 @@ def generate_launch_description() -> LaunchDescription:
             default_value=EnvironmentVariable(PROFILE_VARS[0], default_value=EnvironmentVariable(
                 PROFILE_VARS[1], default_value=installed_profile)),
             description="Fast DDS profiles file for the node ('none' keeps the environment as it is)"),
+        DeclareLaunchArgument("rviz", default_value="false", description="also start rviz2 with the cvsd_ros view"),
+        DeclareLaunchArgument("rviz_config", default_value=PathJoinSubstitution([share, "rviz", "cvsd_ros.rviz"]),
+                              description="RViz 2 config (topics under /register_node/ follow the node's name)"),
     ]
     return LaunchDescription([*arguments, OpaqueFunction(function=_node)])

@@ -173,7 +173,7 @@ def test_register_bag_against_map_topic_is_accurate(demo_mcap, tmp_path):
     rows = register_bag(demo_mcap.path, QUERY_TOPIC, map_topic=MAP_TOPIC, gt_topic=GT_TOPIC,
                         out_csv=out, overrides=FAST_REGISTRATION, progress=False)
     table = read_csv(out)
-    assert list(table[0]) == ["stamp", "x", "y", "z", "qx", "qy", "qz", "qw", "confidence",
+    assert list(table[0]) == ["stamp", "x", "y", "z", "qx", "qy", "qz", "qw", "confidence", "accepted",
                               "num_inliers", "time_s", "rte_m", "rre_deg", "status"]
     assert len(table) == len(rows) == len(demo_mcap.query_points)
     assert [int(r["stamp"].replace(".", "")) for r in table] == demo_mcap.query_stamps_ns
@@ -187,6 +187,7 @@ def test_register_bag_against_map_topic_is_accurate(demo_mcap, tmp_path):
         assert abs(float(row["rte_m"]) - np.linalg.norm(position - T_true[:3, 3])) < 1e-6
         assert float(row["rre_deg"]) < 2.0
         assert 0.0 <= float(row["confidence"]) <= 1.0 and int(row["num_inliers"]) >= 3
+        assert row["accepted"] == str(float(row["confidence"]) >= 0.9)   # register_node's default
         assert float(row["time_s"]) > 0
 
 
@@ -453,3 +454,177 @@ def test_make_demo_cli(tmp_path, capsys):
     assert bag_topics(out)[QUERY_TOPIC] == ("sensor_msgs/msg/PointCloud2", 1)
     assert main(["make-demo", str(out)]) == 2
     assert "exists already" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- ROS 1 bags
+
+
+def luminar_bag(shared_data) -> Path:
+    path = shared_data / "ros1_bag_luminar" / "test.bag"
+    if not path.is_file():
+        pytest.skip(f"the real ROS 1 bag is not here: {path}")
+    return path
+
+
+def ros1_cloud_by_hand(raw: bytes) -> dict:
+    """A ROS 1 sensor_msgs/PointCloud2, parsed from its wire bytes with struct (ROS 1 order:
+    header seq, stamp sec, nsec, frame_id; height, width, fields[], is_bigendian, point_step,
+    row_step, data[], is_dense), the independent expectation for the reader."""
+    import struct
+
+    offset = 0
+
+    def take(fmt):
+        nonlocal offset
+        values = struct.unpack_from("<" + fmt, raw, offset)
+        offset += struct.calcsize("<" + fmt)
+        return values
+
+    def string():
+        (length,) = take("I")
+        nonlocal offset
+        text = raw[offset:offset + length].decode()
+        offset += length
+        return text
+
+    _, sec, nsec = take("III")
+    frame = string()
+    height, width = take("II")
+    (num_fields,) = take("I")
+    fields = []
+    for _ in range(num_fields):
+        name = string()
+        field_offset, datatype, count = take("IBI")
+        fields.append((name, field_offset, datatype, count))
+    _, point_step, _ = take("BII")
+    (size,) = take("I")
+    data = np.frombuffer(raw, np.uint8, size, offset)
+    records = data.reshape(height * width, point_step)
+    xyz = records[:, :12].copy().view("<f4").reshape(-1, 3)
+    intensity = records[:, 16:20].copy().view("<f4").reshape(-1)
+    return {"stamp_ns": sec * 10**9 + nsec, "frame": frame, "fields": [f[0] for f in fields], "xyz": xyz,
+            "intensity": intensity}
+
+
+@pytest.fixture(scope="module")
+def luminar_by_hand(shared_data):
+    from rosbags.rosbag1 import Reader
+
+    with Reader(luminar_bag(shared_data)) as reader:
+        connections = [c for c in reader.connections if c.topic == "/luminar_pointcloud"]
+        return [ros1_cloud_by_hand(bytes(raw)) for _, _, raw in reader.messages(connections)]
+
+
+def test_a_real_ros1_bag_reads_under_ros2_names_with_its_extra_fields(shared_data, luminar_by_hand):
+    path = luminar_bag(shared_data)
+    topics = bag_topics(path)
+    assert topics["/luminar_pointcloud"] == ("sensor_msgs/msg/PointCloud2", 5)
+    assert topics["/base_pose_ground_truth"] == ("nav_msgs/msg/Odometry", 5)
+    clouds = list(read_pointclouds(path, "/luminar_pointcloud"))
+    assert len(clouds) == len(luminar_by_hand) == 5
+    for (stamp, frame, points), expected in zip(clouds, luminar_by_hand):
+        assert expected["fields"] == ["x", "y", "z", "intensity", "time_sec", "time_nsec", "laser_id"]
+        assert (stamp, frame) == (expected["stamp_ns"], "luminar_lidar")
+        finite = np.isfinite(expected["xyz"]).all(axis=1)
+        np.testing.assert_array_equal(points[:, :3], expected["xyz"][finite])
+        np.testing.assert_array_equal(points[:, 3], expected["intensity"][finite])
+    # Odometry from ROS 1 reads as poses too (the 2-D simulator's, unrelated to the LiDAR).
+    poses = list(read_poses(path, "/base_pose_ground_truth"))
+    assert len(poses) == 5 and all(np.allclose(T[3], [0, 0, 0, 1]) for _, _, T in poses)
+
+
+def test_ros1_messages_become_ros2_cdr_that_rclpy_decodes(shared_data, luminar_by_hand):
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    path = luminar_bag(shared_data)
+    messages = [m for m in read_messages(path, ["/luminar_pointcloud"])]
+    assert len(messages) == 5
+    for (topic, msgtype, _, cdr), expected in zip(messages, luminar_by_hand):
+        assert cdr[:4] == b"\x00\x01\x00\x00"  # CDR little-endian encapsulation, not ROS 1 bytes
+        msg = deserialize_message(cdr, PointCloud2)
+        assert msg.header.frame_id == "luminar_lidar"
+        assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == expected["stamp_ns"]
+        assert [f.name for f in msg.fields] == expected["fields"] and msg.point_step == 32
+        points = cloud_to_array(msg)
+        finite = np.isfinite(expected["xyz"]).all(axis=1)
+        np.testing.assert_array_equal(points[:, :3], expected["xyz"][finite])
+
+
+def test_register_cli_on_a_real_ros1_bag_with_a_plot(shared_data, tmp_path, capsys):
+    """The issue's failing command: `cvsd-bag register` on a ROS 1 .bag. The map is the first
+    scan (a file), so the first pose is the identity; the truck drives ~23 m/s along y, so every
+    accepted pose lies ahead of the first, within 2.5 m per 0.1 s frame."""
+    path = luminar_bag(shared_data)
+    first = next(read_pointclouds(path, "/luminar_pointcloud"))[2]
+    from cvsd_model.io import write_points
+
+    map_file = write_points(tmp_path / "first.npy", first)
+    out, plot = tmp_path / "poses.csv", tmp_path / "run.png"
+    assert main(["register", str(path), "--query-topic", "/luminar_pointcloud", "--map", str(map_file),
+                 "--out", str(out), "--plot", str(plot), "--set", "ransac.num_hypotheses=3000"]) == 0
+    assert "wrote 5 rows" in capsys.readouterr().out
+    rows = read_csv(out)
+    assert len(rows) == 5 and all(r["status"] == "ok" for r in rows)
+    assert np.allclose([float(rows[0][k]) for k in ("x", "y", "z")], 0.0, atol=0.02)
+    assert rows[0]["accepted"] == "True"
+    for i, row in enumerate(rows):
+        if row["accepted"] == "True":
+            assert 0.0 <= float(row["y"]) <= 2.5 * i + 0.1 and abs(float(row["x"])) < 1.0, row
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_play_a_ros1_bag_through_rclpy(shared_data, ros_context, luminar_by_hand):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import PointCloud2
+
+    path = luminar_bag(shared_data)
+    topic = f"/t{uuid.uuid4().hex[:8]}/luminar"
+    player = rclpy.create_node("ros1_player_test", context=ros_context)
+    listener = rclpy.create_node("ros1_listener_test", context=ros_context)
+    received = []
+    listener.create_subscription(PointCloud2, topic, received.append, 10)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(listener)
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault("count", play_bag(
+        path, player, topics=["/luminar_pointcloud"], remap={"/luminar_pointcloud": topic},
+        wait_for_subscribers=10.0, rate=5.0, progress=False)))
+    thread.start()
+    try:
+        assert spin_until(executor, lambda: len(received) == 5, timeout=30.0), len(received)
+    finally:
+        thread.join(timeout=30.0)
+        executor.shutdown()
+        player.destroy_node()
+        listener.destroy_node()
+    assert result["count"] == 5
+    for msg, expected in zip(received, luminar_by_hand):
+        assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == expected["stamp_ns"]
+        finite = np.isfinite(expected["xyz"]).all(axis=1)
+        np.testing.assert_array_equal(cloud_to_array(msg)[:, :3], expected["xyz"][finite])
+
+
+# ----------------------------------------------------------------------------- the run's picture
+
+
+def red_pixels(png: Path) -> int:
+    import matplotlib.image
+
+    image = (matplotlib.image.imread(png)[..., :3] * 255).astype(int)
+    red = np.array([214, 39, 40])  # tab:red, the rejected scans' crosses
+    return int(np.sum(np.abs(image - red).sum(axis=-1) < 40))
+
+
+def test_the_run_picture_marks_rejected_scans_and_only_them(tmp_path):
+    from cvsd_ros.run_plot import ScanOutcome, plot_run
+
+    rng = np.random.default_rng(0)
+    map_points = rng.uniform(-50, 50, (5000, 3))
+    accepted = [ScanOutcome(i * 10**8, True, 0.95, 0.3, (i, 0.0), (i, 0.0), 0.01) for i in range(8)]
+    rejected = [ScanOutcome(9 * 10**8, False, 0.2, 0.4, (30.0, 30.0), (9.0, 0.0))]
+    clean = plot_run(map_points, accepted, tmp_path / "clean.png", min_confidence=0.9)
+    marked = plot_run(map_points, accepted + rejected, tmp_path / "marked.png", min_confidence=0.9)
+    assert red_pixels(clean) == 0
+    assert red_pixels(marked) > 30

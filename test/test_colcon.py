@@ -135,11 +135,11 @@ def _ros2(install_base: Path, domain_id: int) -> tuple[str, dict[str, str]]:
 
 
 def _pose_over_dds(command: list[str], env: dict[str, str], domain_id: int, pose_topic: str,
-                   map_topic: str, query_topic: str, cwd: Path, on_running=None, prepare=None):
+                   map_topic: str, query_topic: str, cwd: Path, on_running=None, prepare=None,
+                   stop=None):
     """Start `command`, publish the town map and queries, return (pose, output, rc, on_running's
     result); `prepare(node, executor, process)` runs first (e.g. lifecycle transitions). The command is
-    stopped as Ctrl-C in a terminal stops it: SIGINT to its process group."""
-    import numpy as np
+    stopped as Ctrl-C in a terminal stops it, SIGINT to its process group (or by `stop(process)`)."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from rclpy.executors import SingleThreadedExecutor
@@ -182,7 +182,10 @@ def _pose_over_dds(command: list[str], env: dict[str, str], domain_id: int, pose
     finally:
         rclpy.shutdown(context=context)
         if process.poll() is None:
-            os.killpg(process.pid, signal.SIGINT)
+            if stop is not None:
+                stop(process)
+            else:
+                os.killpg(process.pid, signal.SIGINT)
         try:
             output = process.communicate(timeout=60)[0]
         except subprocess.TimeoutExpired:
@@ -220,6 +223,49 @@ def test_ros2_run_starts_the_installed_node_and_it_answers_with_a_pose(install_b
                                               "/colcon/velodyne_points", tmp_path)
     assert returncode == 0, output[-4000:]
     assert "map ready" in output, output[-4000:]
+    assert_clean_stop(output)
+
+
+def assert_clean_stop(output: str, launched: bool = False) -> None:
+    """The node went through its lifecycle shutdown, printed no traceback, and (under launch)
+    launch saw it end cleanly, not die of the signal."""
+    assert "shut down from 'active'" in output, output[-4000:]
+    assert "Traceback" not in output, output[-4000:]
+    if launched:
+        assert "process has died" not in output and "process has finished cleanly" in output, output[-4000:]
+
+
+@requires_ros2_cli
+def test_sigterm_stops_the_node_cleanly_under_ros2_run_and_ros2_launch(install_base, tmp_path):
+    """SIGTERM (systemd, docker stop, launch's escalation after SIGINT) to the node: under
+    `ros2 run` the node shuts down and ros2 run passes its status on, 0; under `ros2 launch`,
+    launch reports that it finished cleanly (launch's own answer to a SIGTERM sent to launch
+    itself is to exit and orphan its processes: that is launch's, not the node's)."""
+    import psutil
+
+    domain = _domain(5)
+    ros2, env = _ros2(install_base, domain)
+    params = _fast_params_file(tmp_path / "params.yaml")
+
+    def terminate_node(process):
+        node = next(c for c in psutil.Process(process.pid).children(recursive=True)
+                    if "--ros-args" in " ".join(c.cmdline()))
+        node.send_signal(signal.SIGTERM)
+
+    command = [ros2, "run", "cvsd_ros", "register_node", "--ros-args", "--params-file", str(params),
+               "-r", "query_points:=/term/velodyne_points", "-r", "map_points:=/term/map_points"]
+    _, output, returncode, _ = _pose_over_dds(command, env, domain, "/register_node/pose", "/term/map_points",
+                                              "/term/velodyne_points", tmp_path, stop=terminate_node)
+    assert returncode == 0, output[-4000:]
+    assert "SIGTERM: shutting down" in output, output[-4000:]
+    assert_clean_stop(output)
+
+    command = [ros2, "launch", "cvsd_ros", "register_node.launch.py", f"params_file:={params}",
+               "query_points:=/term2/points", "map_points:=/term2/map"]
+    _, output, returncode, _ = _pose_over_dds(command, env, domain, "/register_node/pose", "/term2/map",
+                                              "/term2/points", tmp_path, stop=terminate_node)
+    assert returncode == 0, output[-4000:]
+    assert_clean_stop(output, launched=True)
 
 
 @requires_ros2_cli
@@ -250,6 +296,7 @@ def test_ros2_launch_in_a_namespace_answers_with_a_pose_and_sets_the_large_data_
                                                   "/prior_map", "/robot1/ouster/points", tmp_path,
                                                   on_running=_node_process)
     assert returncode == 0, output[-4000:]
+    assert_clean_stop(output, launched=True)
     assert found is not None, output[-4000:]
     cmdline, node_env = found
     assert "__ns:=/robot1" in cmdline and "__node:=register_node" in cmdline, cmdline

@@ -139,6 +139,50 @@ def test_key_follows_checkpoint_contents_not_path(tmp_path, map_points, monkeypa
     assert cache_key("f", FakeRegistrator()).digest != k2.digest
 
 
+def test_describe_modules_cover_what_describing_runs():
+    from cvsd_model.descriptors.cvsd import CvsdBackend
+    from cvsd_model.descriptors.fpfh import FpfhBackend
+
+    package = Path(map_cache.__file__).resolve().parents[1]
+
+    def names(backend):
+        return {str(p.relative_to(package)) for p in map_cache.describe_modules(backend)}
+
+    cvsd = names(CvsdBackend)
+    # The files issue 20 names, found through the imports (not a hand-written list).
+    for expected in ("cvsd_model/descriptors/cvsd.py", "cvsd_model/network.py", "cvsd_model/checkpoint.py",
+                     "cvsd_model/descriptors/base.py", "cvsd_ros/prior_map.py"):
+        assert expected in cvsd, expected
+    backbone = {p for p in cvsd if p.startswith("cvsd_model/backbone/")}
+    assert backbone == {str(p.relative_to(package)) for p in (package / "cvsd_model" / "backbone").glob("*.py")}
+    fpfh = names(FpfhBackend)
+    assert "cvsd_model/descriptors/fpfh.py" in fpfh and "cvsd_model/descriptors/cvsd.py" not in fpfh
+    assert "cvsd_model/network.py" not in fpfh  # FPFH runs no network: its maps stay cached
+    assert names(object()) == {"cvsd_ros/prior_map.py"}
+
+
+def test_an_edit_of_any_describe_file_or_function_changes_the_key(map_points, registrator, monkeypatch):
+    fingerprint = map_fingerprint(map_points, SETTINGS)
+    base = cache_key(fingerprint, registrator).digest
+    files = map_cache.describe_modules(registrator.backend)
+    assert len(files) >= 3
+    for edited in files:
+        monkeypatch.setattr(map_cache, "_read_source",
+                            lambda path, edited=edited: path.read_bytes() + (b"\n# edit" if path == edited else b""))
+        assert cache_key(fingerprint, registrator).digest != base, edited
+    monkeypatch.setattr(map_cache, "_read_source", Path.read_bytes)
+    assert cache_key(fingerprint, registrator).digest == base
+
+    # A new Registrator.describe (its source differs) is a new key, although it computes the same.
+    original = Registrator.describe
+
+    def describe(self, points, role="map"):  # same behaviour, other code
+        return original(self, points, role)
+
+    monkeypatch.setattr(Registrator, "describe", describe)
+    assert cache_key(fingerprint, registrator).digest != base
+
+
 @pytest.mark.parametrize("damage", ["truncate_tensors", "flip_tensor_byte", "bad_json", "no_meta",
                                     "other_version", "other_key_parts", "shape_mismatch"])
 def test_damaged_entry_is_ignored_with_a_reason_and_rewritten(tmp_path, map_points, prepared, registrator, damage):

@@ -158,7 +158,9 @@ def test_tf_tree_world_frame_and_map_to_odom(context, town, tf2_ros):
 
 
 def test_missing_sensor_transform_is_counted_and_publishes_nothing(context, town, tf2_ros):
-    node = build_node(context, stack_params(Parameter("tf_timeout", value=0.1)))
+    """extrinsic_source tf stays strict (auto would fall back to base_to_sensor: test_node_first_hour)."""
+    node = build_node(context, stack_params(Parameter("extrinsic_source", value="tf"),
+                                            Parameter("tf_timeout", value=0.1)))
     try:
         node.on_map(array_to_cloud(town, "map"))
         assert node.relocalizer.wait_idle(60)
@@ -442,3 +444,26 @@ def test_map_cache_hit_on_restart(context, town, tmp_path):
         assert results[0].accepted and rte < 0.3 and rre < 1.0
     finally:
         second.destroy_node()
+
+    # The map file rewritten in place (same path, other points): described again after a restart.
+    moved = town.copy()
+    moved[:, 0] += 0.5
+    write_points(map_file, moved)
+    third = build_node(context, params, start_worker=False)
+    try:
+        assert third.relocalizer.stats().map_cache_hits == 0
+        points = np.concatenate([s.points[:, :3] + s.origin for s in third.relocalizer.map.submaps])
+        assert float(points[:, 0].mean()) == pytest.approx(float(town[:, 0].mean()) + 0.5, abs=0.1)
+    finally:
+        third.destroy_node()
+    # A recipe key that describing reads (the superpoint count) changed: described again.
+    superpoints = next(p.value for p in params if p.name == "recipe.matching.num_superpoints")
+    other = [p for p in params if p.name != "recipe.matching.num_superpoints"] + [
+        Parameter("recipe.matching.num_superpoints", value=superpoints + 32)]
+    fourth = build_node(context, other, start_worker=False)
+    try:
+        assert fourth.relocalizer.stats().map_cache_hits == 0
+        assert len(fourth.relocalizer.map.submaps[0].descriptors.points) == superpoints + 32
+    finally:
+        fourth.destroy_node()
+    assert len(list((tmp_path / "cache").iterdir())) == 3  # one entry per map state, none replaced

@@ -30,6 +30,8 @@ JAZZY_ROS_PACKAGES = {
     "diagnostic_msgs": "jazzy/distribution.yaml: common_interfaces 5.3.8",
     "lifecycle_msgs": "jazzy/distribution.yaml: rcl_interfaces 2.0.4",
     "builtin_interfaces": "jazzy/distribution.yaml: rcl_interfaces 2.0.4",
+    "rcl_interfaces": "jazzy/distribution.yaml: rcl_interfaces 2.0.4",
+    "rosgraph_msgs": "jazzy/distribution.yaml: rcl_interfaces 2.0.4",
     "tf2_msgs": "jazzy/distribution.yaml: geometry2 0.36.22",
     "tf2_ros_py": "jazzy/distribution.yaml: geometry2 0.36.22 (the Python tf2_ros; tf2_ros is C++)",
     "ament_index_python": "jazzy/distribution.yaml: ament_index 1.8.4",
@@ -93,3 +95,51 @@ def test_pip_only_libraries_are_pinned_in_requirements_and_named_in_the_readme()
     for name in PIP_ONLY:
         assert name in section, f"{name} is not mentioned in the README's install section"
     assert "rosdep install" in section and "requirements.txt" in section
+
+
+def _imported_top_level_modules() -> set[str]:
+    """Every top-level module the package's code (cvsd_ros, cvsd_model, launch files) imports."""
+    import ast
+
+    modules: set[str] = set()
+    for path in [*REPO.joinpath("cvsd_ros").glob("*.py"), *REPO.joinpath("cvsd_model").rglob("*.py"),
+                 *REPO.joinpath("launch").glob("*.py")]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                modules.update(alias.name.split(".")[0] for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                modules.add(node.module.split(".")[0])
+    return modules
+
+
+def _ros_package_of(module: str) -> str | None:
+    """The ROS package that provides `module`, from where it is installed: a PyPI ROS wheel
+    (distribution ros-*: the package is the module's name) or the ROS build of ../shared/ros
+    (.ros/install: the distribution is the colcon package, e.g. tf2_ros_py for tf2_ros);
+    None for anything else (the standard library, pip packages, this package)."""
+    import importlib.metadata
+    import importlib.util
+
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        return None
+    distributions = importlib.metadata.packages_distributions().get(module, [])
+    if any(name.startswith("ros-") for name in distributions):
+        return module
+    if str(REPO / ".ros" / "install") in spec.origin:
+        return next((name for name in distributions if name != module), module)
+    return None
+
+
+def test_package_xml_declares_every_ros_package_the_code_imports():
+    import pytest
+
+    from conftest import _tf2_missing_reason
+
+    if _tf2_missing_reason() is not None:
+        pytest.skip("the ROS build of ../shared/ros is not here: tf2_ros / launch cannot be attributed")
+    imported = {package for module in _imported_top_level_modules() if (package := _ros_package_of(module))}
+    assert {"rclpy", "sensor_msgs", "tf2_ros_py", "launch_ros", "rcl_interfaces", "rosgraph_msgs"} <= imported, imported
+    declared = {dep.name for dep in _package().exec_depends}
+    assert imported <= declared, f"imported but not in package.xml: {sorted(imported - declared)}"
+    assert imported <= set(JAZZY_ROS_PACKAGES), sorted(imported - set(JAZZY_ROS_PACKAGES))

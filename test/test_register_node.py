@@ -634,3 +634,46 @@ def test_recipe_file_sets_the_recipe_defaults(context, tmp_path):
     broken.write_text("matching:\n  num_superpoint: 10\n")
     with pytest.raises(RegisterNodeError, match="recipe_file.*num_superpoint"):
         build_node(context, [Parameter("recipe_file", value=str(broken))], start_worker=False)
+
+
+# The node's defaults as a user reads them in the README and config comments, written here by
+# hand (not read from the YAML the node reads): changing a default means changing this table.
+EXPECTED_NODE_DEFAULTS = {
+    "autostart": True, "map_frame": "map", "odom_frame": "odom", "base_frame": "base_link",
+    "extrinsic_source": "auto", "base_to_sensor": [0.0] * 6, "odometry_source": "auto", "publish_tf": False,
+    "transform_tolerance": 0.5, "tf_publish_rate": 10.0, "tf_timeout": 0.2, "map_path": "", "query_qos": "auto",
+    "max_scan_age": 2.0, "recipe_file": "relocalization.yaml", "min_confidence": 0.9, "mode": "continuous",
+    "relocalize_timeout": 30.0, "map_voxel_size": 0.2, "submap_size": 100.0, "submap_overlap": 60.0,
+    "min_submap_points": 500, "place_search": "bev", "screen_keep": 3, "prior_radius": 30.0,
+    "tracking_radius": 30.0, "widen_after": 3, "widen_factor": 2.0, "gate_translation": 2.0,
+    "gate_rotation_deg": 10.0, "global_check_every": 10, "publish_initialpose": False,
+    "covariance_floor_position": 0.28, "covariance_floor_rotation_deg": 0.28, "diagnostics_period": 1.0,
+    "aligned_points_voxel": 0.2, "map_cloud_voxel": 0.5, "backend": "fpfh", "checkpoint": "",
+}
+# The product recipe (config/relocalization.yaml over the paper's config/cvsd_reg.yaml): the keys it
+# changes, and the paper's values it keeps that a relocalizing user depends on.
+EXPECTED_PRODUCT_RECIPE = {
+    "matching.num_superpoints": 2048, "matching.top_k": 1024, "matching.target_points": "dense",
+    "coarse.estimator": "consistency", "coarse.compatibility_threshold": 0.6, "coarse.num_seeds": 100,
+    "coarse.neighbours": 15, "lgr.iterations": 50, "lgr.inlier_threshold": 0.6, "lgr.patch_size": 0,
+    "ransac.inlier_threshold": 1.5, "fine.enabled": True, "fine.method": "PLANE_ICP",
+    "fine.max_correspondence_distance": 1.0, "fine.inlier_distance": 0.5, "verify.enabled": True,
+    "verify.inlier_distance": 0.5, "verify.observed_radius": 2.0, "verify.degenerate_constraint": 2.0,
+    "verify.distinct_translation": 2.0, "verify.distinct_rotation_deg": 5.0, "fpfh.voxel_size": 0.45,
+    "fpfh.normal_radius": 1.2, "fpfh.feature_radius": 2.0, "fpfh.implementation": "open3d",
+}
+
+
+def test_declared_defaults_match_the_documented_table(context):
+    node = build_node(context, start_worker=False)
+    try:
+        for name, expected in EXPECTED_NODE_DEFAULTS.items():
+            if name == "map_cache_dir":
+                continue
+            value = node.get_parameter(name).value
+            assert (list(value) if name == "base_to_sensor" else value) == expected, name
+        for key, expected in EXPECTED_PRODUCT_RECIPE.items():
+            assert node.get_parameter(f"recipe.{key}").value == expected, key
+        assert set(EXPECTED_NODE_DEFAULTS) | {"map_cache_dir"} == set(NODE_PARAMETERS) | {"backend", "checkpoint"}
+    finally:
+        node.destroy_node()

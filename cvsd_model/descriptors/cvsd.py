@@ -35,7 +35,7 @@ from cvsd_model.precision import PrecisionDecision, fast_bfloat16, resolve_preci
 
 #: float32: exact reference arithmetic. bfloat16: torch.autocast (matmuls, convolutions and
 #: attention in bfloat16, norms and reductions in float32); faster on CPUs with AMX-BF16 or
-#: AVX512-BF16 and on recent GPUs, slower where bfloat16 is emulated (docs/benchmarks.md,
+#: AVX512-BF16 and on recent GPUs, slower where bfloat16 is emulated (docs/benchmarks_history.md,
 #: Backbone). auto: bfloat16 where the hardware runs it natively, else float32; the decision
 #: and its reason: cvsd_model.precision.resolve_precision, kept as backend.precision_decision.
 PRECISIONS = PRECISION_CHOICES
