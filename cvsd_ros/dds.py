@@ -20,35 +20,19 @@ import os
 from pathlib import Path
 from typing import MutableMapping
 
+from cvsd_ros.share import package_file
+
 PACKAGE = "cvsd_ros"
 PROFILE_NAME = "fastdds_large_data.xml"
 #: Environment variables Fast DDS reads the profiles file from: 2.x (Jazzy), then 3.x.
 PROFILE_ENV_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 
-_REPO_CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 
 def large_data_profile_path() -> Path:
     """The profile file: the source checkout's config/ copy, else the installed
     share/cvsd_ros/config copy (ament index). Raises FileNotFoundError if neither exists."""
-    candidate = _REPO_CONFIG / PROFILE_NAME
-    if candidate.is_file():
-        return candidate
-    installed = None
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-
-        try:
-            installed = Path(get_package_share_directory(PACKAGE)) / "config" / PROFILE_NAME
-        except (PackageNotFoundError, EnvironmentError):
-            installed = None
-    except ImportError:
-        installed = None
-    if installed is not None and installed.is_file():
-        return installed
-    raise FileNotFoundError(
-        f"cannot find {PROFILE_NAME}: not at {candidate} and cvsd_ros is not in the ament index "
-        "(source the install's setup script or run from the repository)")
+    return package_file("config", PROFILE_NAME)
 
 
 def user_profile(env: MutableMapping[str, str] | None = None) -> str | None:

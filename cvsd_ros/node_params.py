@@ -257,24 +257,12 @@ def repo_params_file() -> Path:
 
 def default_params_file() -> Path:
     """The node's defaults file: the source checkout's, else the installed share/cvsd_ros copy."""
-    candidate = repo_params_file()
-    if candidate.is_file():
-        return candidate
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+    from cvsd_ros.share import package_file
 
-        try:
-            installed = Path(get_package_share_directory(PACKAGE)) / "config" / PARAMS_FILE_NAME
-        except PackageNotFoundError:
-            installed = None
-    except ImportError:
-        installed = None
-    if installed is not None and installed.is_file():
-        return installed
-    raise RegisterNodeError(
-        f"cannot find {PARAMS_FILE_NAME}: not at {candidate} and cvsd_ros is not in the ament index "
-        "(source the install's setup script or run from the repository)"
-    )
+    try:
+        return package_file("config", PARAMS_FILE_NAME)
+    except FileNotFoundError as exc:
+        raise RegisterNodeError(str(exc)) from None
 
 
 def read_params_file(path: Path, node_name: str = NODE_NAME) -> dict[str, Any]:

@@ -102,29 +102,13 @@ def test_installed_register_node_runs_from_the_install_alone(install_base, tmp_p
 import signal  # noqa: E402
 import time  # noqa: E402
 
-import yaml  # noqa: E402
 
 from conftest import requires_ros2_cli, ros_env, ROS_INSTALL  # noqa: E402
+from test_register_node import fast_params_file  # noqa: E402
 
 
 def _domain(offset: int) -> int:
     return 120 + (os.getpid() + 50 + offset) % 100
-
-
-def _fast_params_file(path: Path, node_key: str = "register_node") -> Path:
-    from test_relocalizer import FAST_RECIPE
-
-    recipe: dict = {}
-    for key, value in FAST_RECIPE.items():
-        *parents, leaf = key.split(".")
-        node = recipe
-        for parent in parents:
-            node = node.setdefault(parent, {})
-        node[leaf] = value
-    path.write_text(yaml.safe_dump({node_key: {"ros__parameters": {
-        "submap_size": 0.0, "map_voxel_size": 0.3, "diagnostics_period": 0.2, "recipe": recipe,
-        "extrinsic_source": "static", "max_scan_age": 0.0, "map_cache_dir": ""}}}))
-    return path
 
 
 def _ros2(install_base: Path, domain_id: int) -> tuple[str, dict[str, str]]:
@@ -216,7 +200,7 @@ def _node_process(process):
 def test_ros2_run_starts_the_installed_node_and_it_answers_with_a_pose(install_base, tmp_path):
     domain = _domain(1)
     ros2, env = _ros2(install_base, domain)
-    params = _fast_params_file(tmp_path / "params.yaml")
+    params = fast_params_file(tmp_path / "params.yaml")
     command = [ros2, "run", "cvsd_ros", "register_node", "--ros-args", "--params-file", str(params),
                "-r", "query_points:=/colcon/velodyne_points", "-r", "map_points:=/colcon/map_points"]
     _, output, returncode, _ = _pose_over_dds(command, env, domain, "/register_node/pose", "/colcon/map_points",
@@ -245,7 +229,7 @@ def test_sigterm_stops_the_node_cleanly_under_ros2_run_and_ros2_launch(install_b
 
     domain = _domain(5)
     ros2, env = _ros2(install_base, domain)
-    params = _fast_params_file(tmp_path / "params.yaml")
+    params = fast_params_file(tmp_path / "params.yaml")
 
     def terminate_node(process):
         node = next(c for c in psutil.Process(process.pid).children(recursive=True)
@@ -288,7 +272,7 @@ def test_ros2_launch_in_a_namespace_answers_with_a_pose_and_sets_the_large_data_
     launch file applies it anyway (else the default recipe and TF extrinsics: no pose in time)."""
     domain = _domain(3)
     ros2, env = _ros2(install_base, domain)
-    params = _fast_params_file(tmp_path / "params.yaml")
+    params = fast_params_file(tmp_path / "params.yaml")
     command = [ros2, "launch", "cvsd_ros", "register_node.launch.py", f"params_file:={params}",
                "namespace:=robot1", "query_points:=/robot1/ouster/points", "map_points:=/prior_map"]
 
@@ -315,7 +299,7 @@ def test_ros2_launch_with_autostart_false_waits_for_a_lifecycle_manager(install_
 
     domain = _domain(4)
     ros2, env = _ros2(install_base, domain)
-    params = _fast_params_file(tmp_path / "params.yaml")
+    params = fast_params_file(tmp_path / "params.yaml")
     command = [ros2, "launch", "cvsd_ros", "register_node.launch.py", f"params_file:={params}",
                "autostart:=false", "node_name:=localizer", "fastdds_profile:=none",
                "query_points:=/lc/points", "map_points:=/lc/map"]

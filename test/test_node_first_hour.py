@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
 import yaml
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.parameter import Parameter
@@ -26,27 +25,12 @@ from sensor_msgs.msg import PointCloud2
 
 from cvsd_ros import register_node as register_node_module
 from cvsd_ros.pointcloud2 import array_to_cloud, cloud_to_array
-from test_register_node import FAST_PARAMS, FAST_RECIPE, Harness, build_node, pose_to_matrix
-from test_relocalizer import live_poses, live_query, make_town_map, pose_errors, yaw_transform
+from test_register_node import (DOMAIN_ID, FAST_PARAMS, Harness, build_node, context, fast_params_file,  # noqa: F401
+                                pose_to_matrix, town)
+from test_relocalizer import live_poses, live_query, pose_errors, yaw_transform
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_ID = 1 + (os.getpid() + 37) % 90
-if DOMAIN_ID == 73:
-    DOMAIN_ID = 91
 T_BASE_SENSOR = yaw_transform(0.8, 0.0, 1.4, math.radians(15.0))   # os_sensor in base_link
-
-
-@pytest.fixture(scope="module")
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
-@pytest.fixture(scope="module")
-def town() -> np.ndarray:
-    return make_town_map()
 
 
 def node_env() -> dict[str, str]:
@@ -66,17 +50,6 @@ def static_transform(T: np.ndarray, parent: str, child: str, stamp) -> Transform
     return msg
 
 
-def recipe_yaml() -> dict:
-    recipe: dict = {}
-    for key, value in FAST_RECIPE.items():
-        node = recipe
-        *parents, leaf = key.split(".")
-        for parent in parents:
-            node = node.setdefault(parent, {})
-        node[leaf] = value
-    return recipe
-
-
 def test_a_bare_lidar_topic_without_tf_gets_a_pose_then_tf_once_it_appears(context, town, tmp_path):
     """The node in its own process, extrinsic_source auto (the default), no TF tree: a cloud in
     frame os_sensor gets a pose (base_to_sensor: identity), with one WARN naming both frames and
@@ -84,10 +57,8 @@ def test_a_bare_lidar_topic_without_tf_gets_a_pose_then_tf_once_it_appears(conte
     module, why = register_node_module.tf2_ros_module()
     if module is None:
         pytest.skip(why)
-    params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({"register_node": {"ros__parameters": {
-        "submap_size": 0.0, "map_voxel_size": 0.3, "diagnostics_period": 0.2, "recipe": recipe_yaml(),
-        "max_scan_age": 0.0, "map_cache_dir": "", "tf_timeout": 0.5}}}))
+    # The node's own extrinsic default (auto), a short TF wait.
+    params = fast_params_file(tmp_path / "params.yaml", extrinsic_source=None, tf_timeout=0.5)
     process = subprocess.Popen(
         [sys.executable, "-m", "cvsd_ros.register_node", "--ros-args",
          "--params-file", str(REPO / "config" / "register_node.yaml"), "--params-file", str(params),

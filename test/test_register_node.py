@@ -13,7 +13,6 @@ conftest.py), so parallel test runs on one machine do not hear each other.
 """
 from __future__ import annotations
 
-import math
 import os
 import signal
 import subprocess
@@ -48,7 +47,7 @@ from cvsd_ros.register_node import (
     RegisterNodeError,
     recipe_defaults,
 )
-from test_relocalizer import FAST_RECIPE, live_poses, live_query, make_town_map, pose_errors, yaw_transform
+from test_relocalizer import FAST_RECIPE, live_poses, live_query, make_town_map, pose_errors
 
 REPO = Path(__file__).resolve().parents[1]
 # Own DDS domain per test process (0..101 are safe on Linux; 73 is conftest's shared default).
@@ -110,6 +109,25 @@ class Recorder:
             original(msg)
 
         publisher.publish = publish
+
+
+def fast_params_file(path: Path, node_key: str = "register_node", **parameters) -> Path:
+    """A params file as users write them (nested `recipe:`), with FAST_PARAMS' settings for a node
+    in its own process; `parameters` replace them (None: leave the node's default)."""
+    import yaml
+
+    recipe: dict = {}
+    for key, value in FAST_RECIPE.items():
+        *parents, leaf = key.split(".")
+        node = recipe
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        node[leaf] = value
+    values = {"submap_size": 0.0, "map_voxel_size": 0.3, "diagnostics_period": 0.2, "recipe": recipe,
+              "extrinsic_source": "static", "max_scan_age": 0.0, "map_cache_dir": "", **parameters}
+    values = {k: v for k, v in values.items() if v is not None}
+    path.write_text(yaml.safe_dump({node_key: {"ros__parameters": values}}))
+    return path
 
 
 def pose_to_matrix(pose) -> np.ndarray:
