@@ -149,7 +149,10 @@ def run(args) -> dict:
     command = [sys.executable, "-m", "cvsd_ros.register_node", "--ros-args",
                "--params-file", str(REPO / "config" / "register_node.yaml"),
                "-r", f"query_points:={QUERY_TOPIC}", "-r", f"map_points:={MAP_TOPIC}",
-               "-p", "query_qos:=reliable", "-p", "min_confidence:=0.0", "-p", "diagnostics_period:=0.5"]
+               "-p", "query_qos:=reliable", "-p", "min_confidence:=0.0", "-p", "diagnostics_period:=0.5",
+               # The bench's scans carry synthetic stamps (1 s + k ms) and no TF, as the demo bag's:
+               # never aged, the sensor is the base.
+               "-p", "max_scan_age:=0.0", "-p", "extrinsic_source:=static"]
     if args.recipe == "fast":
         for key, value in FAST_RECIPE.items():
             command += ["-p", f"recipe.{key}:={value}"]
@@ -303,8 +306,8 @@ def markdown(report: dict) -> str:
     lines = [
         f"Command: `{report.get('command', 'bench/node.py')}` at commit {report.get('commit', '?')}"
         + (" (with uncommitted changes)" if report.get("dirty") else "")
-        + f", {report['date']}; {report['machine']}, CPU flags {', '.join(report.get('cpu_flags', [])) or 'none'} of"
-        " avx512f / avx512_bf16 / amx_bf16, load average"
+        + f", {report['date']}; {report['machine']}, {report.get('cpu_flags', 'CPU flags unknown')} (checked:"
+        " avx512f / avx512_bf16 / amx_bf16), load average"
         f" {report['load_average'][0]:.1f} -> {report['load_average'][1]:.1f}. Recipe: "
         + ("the node's defaults (config/register_node.yaml: product recipe config/relocalization.yaml with its"
            " pose verification, BEV place search; FPFH descriptors through this project's pose pipeline, not"

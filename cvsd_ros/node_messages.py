@@ -153,7 +153,7 @@ def voxel_cloud(points: np.ndarray, T: np.ndarray | None, voxel: float, header: 
     """PointCloud2 (x, y, z, intensity) of `points` moved by T (None: as they are), one point per
     voxel of `voxel` metres (0: every point): what RViz draws."""
     from cvsd_ros.pointcloud2 import array_to_cloud
-    from cvsd_ros.relocalizer import voxel_downsample
+    from cvsd_ros.prior_map import voxel_downsample
 
     pts = np.asarray(points, dtype=np.float32)
     pts = pts[np.isfinite(pts[:, :3]).all(axis=1)]

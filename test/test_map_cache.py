@@ -259,3 +259,13 @@ def test_bad_key_and_undescribed_map_are_refused(tmp_path, prepared):
     with pytest.raises(ValueError, match="no descriptors"):
         cache.save("ab12", bare)
     assert not any(tmp_path.iterdir())
+
+
+def test_map_cache_does_not_import_the_relocalizer():
+    """The relocalizer uses the cache; the cache needs only the map's layout (prior_map)."""
+    import ast
+
+    tree = ast.parse(Path(map_cache.__file__).read_text())
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)} | \
+        {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+    assert "cvsd_ros.prior_map" in imported and "cvsd_ros.relocalizer" not in imported
