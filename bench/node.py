@@ -43,7 +43,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from cvsd_model.eval.report import write_markdown_section  # noqa: E402
+from cvsd_model.eval.report import CPU_FLAGS_CHECKED, code_dirty, write_markdown_section  # noqa: E402
+from cvsd_model.eval.report import cpu_flags as report_cpu_flags  # noqa: E402
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
@@ -240,9 +241,16 @@ def run(args) -> dict:
         with bench.lock:
             sent_times = sorted(bench.sent[s] for s in bench.sent if s >= stream_start_stamp)
         base_received = int(before.get("queries_received", "0"))
+        lag_times = []
         for t, v in [(t, v) for t, v in bench.diagnostics if start + 1 <= t <= stream_end]:
             sent_by_then = int(np.searchsorted(sent_times, t))
             lag.append(sent_by_then - (int(v["queries_received"]) - base_received))
+            lag_times.append(t)
+        # The lag of one sample includes the diagnostics message's own transit, so a few messages
+        # are no backlog; a backlog shows as a lag that grows from the first half to the second.
+        middle = start + 1 + 0.5 * (stream_end - start - 1)
+        lag_first = [g for g, t in zip(lag, lag_times) if t < middle]
+        lag_second = [g for g, t in zip(lag, lag_times) if t >= middle]
         times = np.array([t for t, _ in rss])
         values = np.array([m for _, m in rss])
         # Warm-up: torch and Open3D grow their allocator pools during the first registrations.
@@ -264,6 +272,8 @@ def run(args) -> dict:
             "poses_received": len(latencies),
             "max_pending": max(int(v.get("queries_pending", "0")) for v in during) if during else None,
             "max_receive_lag_msgs": int(max(lag)) if lag else None,
+            "max_receive_lag_msgs_first_half": int(max(lag_first)) if lag_first else None,
+            "max_receive_lag_msgs_second_half": int(max(lag_second)) if lag_second else None,
             "registration_ms_median": percentile(registration_ms, 50),
             "registration_ms_min": min(registration_ms) if registration_ms else float("nan"),
             "latency_ms_p50": percentile(latencies, 50),
@@ -307,7 +317,7 @@ def markdown(report: dict) -> str:
         f"Command: `{report.get('command', 'bench/node.py')}` at commit {report.get('commit', '?')}"
         + (" (with uncommitted changes)" if report.get("dirty") else "")
         + f", {report['date']}; {report['machine']}, {report.get('cpu_flags', 'CPU flags unknown')} (checked:"
-        " avx512f / avx512_bf16 / amx_bf16), load average"
+        f" {CPU_FLAGS_CHECKED}), load average"
         f" {report['load_average'][0]:.1f} -> {report['load_average'][1]:.1f}. Recipe: "
         + ("the node's defaults (config/register_node.yaml: product recipe config/relocalization.yaml with its"
            " pose verification, BEV place search; FPFH descriptors through this project's pose pipeline, not"
@@ -332,7 +342,8 @@ def markdown(report: dict) -> str:
         "| measure | value |",
         "|---|---:|",
         f"| queries sent / received by the node | {s['sent']} / {s['received_by_node']} |",
-        f"| largest receive lag of the subscription (messages) | {s['max_receive_lag_msgs']} |",
+        f"| largest receive lag of the subscription (messages): first half / second half |"
+        f" {s.get('max_receive_lag_msgs_first_half', '-')} / {s.get('max_receive_lag_msgs_second_half', '-')} |",
         f"| registered / skipped (newest wins) | {s['registered']} / {s['dropped_newest_wins']} |",
         f"| largest number of queries waiting | {s['max_pending']} |",
         f"| latency query -> pose p50 / p95 / max (ms) | {s['latency_ms_p50']:.0f} / {s['latency_ms_p95']:.0f} / {s['latency_ms_max']:.0f} |",
@@ -355,17 +366,22 @@ def markdown(report: dict) -> str:
 
 
 def stream_reading(s: dict) -> str:
-    """What the stream's numbers say, judged from them: keeping up (every query received, the lag
-    no more than a few messages between two diagnostics samples), at most one query waiting, and
-    the wait for the worker not growing from the first half of the run to the second."""
-    keeps_up = s["received_by_node"] >= s["sent"] and (s["max_receive_lag_msgs"] or 0) <= 3
+    """What the stream's numbers say, judged from them: keeping up (every query received, and the
+    receive lag not growing from the first half of the run to the second: one sample's lag includes
+    the diagnostics message's own transit), at most one query waiting, and the wait for the worker
+    not growing either."""
+    lag_first, lag_second = s.get("max_receive_lag_msgs_first_half"), s.get("max_receive_lag_msgs_second_half")
+    lag_grows = lag_first is not None and lag_second is not None and lag_second > lag_first + 3
+    keeps_up = s["received_by_node"] >= s["sent"] and not lag_grows
     one_waits = s["max_pending"] is not None and s["max_pending"] <= 1
     grows = s["wait_ms_second_half_p50"] > 1.2 * s["wait_ms_first_half_p50"] + 50.0
     return " ".join([
-        ("The subscription keeps up with the stream (every query received; the lag is what arrived between"
-         " two diagnostics samples)." if keeps_up else
+        (f"The subscription keeps up with the stream: every query received, and the receive lag (which"
+         f" includes the diagnostics message's own transit) did not grow ({lag_first} messages at most in the"
+         f" first half, {lag_second} in the second)." if keeps_up else
          f"The subscription does NOT keep up: {s['received_by_node']} of {s['sent']} received, lag up to"
-         f" {s['max_receive_lag_msgs']} messages."),
+         f" {s['max_receive_lag_msgs']} messages (largest {lag_first} in the first half, {lag_second} in the"
+         " second)."),
         ("At most one query waited, so none waited longer than the registration running when it arrived."
          if one_waits else f"Up to {s['max_pending']} queries waited: a backlog."),
         (f"The wait for the worker grew over the run ({s['wait_ms_first_half_p50']:.0f} -> "
@@ -877,16 +893,8 @@ def large_map_reading(report: dict) -> str:
 
 
 def cpu_flags() -> str:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return "CPU flags unknown"
-    flags = set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags |= set(line.split(":", 1)[1].split())
-    wanted = [f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-    return "CPU flags: " + (", ".join(wanted) if wanted else "none of avx512f / avx512_bf16 / amx_bf16")
+    wanted = report_cpu_flags()
+    return "CPU flags: " + (", ".join(wanted) if wanted else f"none of {CPU_FLAGS_CHECKED}")
 
 
 def large_map_main(args) -> int:
@@ -943,8 +951,7 @@ def _recorded(run, args) -> dict:
     report["command"] = _command()
     report["commit"] = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
                                       text=True).stdout.strip()
-    report["dirty"] = bool(subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
-                                          capture_output=True, text=True).stdout.strip())
+    report["dirty"] = code_dirty(REPO)
     return report
 
 

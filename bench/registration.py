@@ -81,7 +81,7 @@ from cvsd_model.data.augment import keep_every_nth_beam, random_point_dropout, r
 from cvsd_model.eval.metrics import auroc, finite_median, registration_errors, success_flags, success_rates  # noqa: E402
 from cvsd_model.geometry import SUCCESS_THRESHOLDS, invert_transform, transform_points  # noqa: E402
 from cvsd_model.io import load_kitti_pairs, load_reference_pairs, read_points  # noqa: E402
-from cvsd_model.eval.report import cpu_flags, run_record, write_markdown_section  # noqa: E402
+from cvsd_model.eval.report import CPU_FLAGS_CHECKED, cpu_flags, run_record, write_markdown_section  # noqa: E402
 
 METHODS = ("ours", "ours_alt", "open3d", "kiss", "kiss_fine")   # every key a report knows; a run picks some
 METHOD_LABELS = {
@@ -1127,7 +1127,7 @@ def main(argv=None):
         "command": command,
         "date": run_meta.get("date", datetime.date.today().isoformat()),
         "machine": run_meta.get("machine", "?") + load + (
-            f" CPU flags (avx512f / avx512_bf16 / amx_bf16 present): {', '.join(run_meta['cpu_flags']) or 'none'}."
+            f" CPU flags ({CPU_FLAGS_CHECKED} present): {', '.join(run_meta['cpu_flags']) or 'none'}."
             if "cpu_flags" in run_meta else ""),
         "versions": run_meta.get("versions", "?") + (
             f" Ours: `config/cvsd_reg.yaml` defaults (backend {cfg.backend}, voxel {cfg.fpfh.voxel_size} m, "

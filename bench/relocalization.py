@@ -45,7 +45,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from cvsd_model.eval.report import run_record, write_markdown_section  # noqa: E402
+from cvsd_model.eval.report import CPU_FLAGS_CHECKED, run_record, write_markdown_section  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data"
 SIM_KINDS = ("vlp16", "hdl32e", "os1_128", "solid_state")
@@ -380,7 +380,7 @@ def markdown(report: dict) -> str:
     lines = [f"Command: `{report['record']['command']}` at commit {report['record']['commit']}"
              f"{' (with uncommitted changes)' if report['record'].get('dirty') else ''}, {report['record']['date']};"
              f" {report['record']['machine']}, CPU flags {', '.join(report['record']['cpu_flags']) or 'none'} of"
-             f" avx512f / avx512_bf16 / amx_bf16, load average {report['record']['load_average']:.1f} at start.",
+             f" {CPU_FLAGS_CHECKED}, load average {report['record']['load_average']:.1f} at start.",
              f"Split: **{report['split']}**. Relocalizer with register_node's defaults (product recipe"
              " config/relocalization.yaml with its pose verification, BEV place search, min_confidence"
              f" {report['min_confidence']}), no prior, any heading. A pose is right within {RIGHT[0]:g} m /"

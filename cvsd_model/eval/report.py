@@ -24,8 +24,13 @@ def write_markdown_section(path: Path, key: str, title: str, body: str) -> None:
     path.write_text(text)
 
 
+# The instruction sets that change CPU timings here by up to 3x (bf16 matmuls, AMX tiles).
+CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+CPU_FLAGS_CHECKED = " / ".join(CPU_FLAGS)
+
+
 def cpu_flags() -> list[str]:
-    """Which of avx512f / avx512_bf16 / amx_bf16 this CPU lists (timings differ by them)."""
+    """Which of avx2 / avx512f / avx512_bf16 / amx_bf16 this CPU lists (timings differ by them)."""
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
@@ -34,7 +39,22 @@ def cpu_flags() -> list[str]:
     for line in text.splitlines():
         if line.startswith("flags"):
             flags |= set(line.split(":", 1)[1].split())
-    return [f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return [f for f in CPU_FLAGS if f in flags]
+
+
+# What benchmarks write: a tree that differs only here still runs the committed code, so the
+# results of one bench in a chain do not mark the next one's run "with uncommitted changes".
+RESULT_PATHS = ("docs", "bench/results")
+
+
+def code_dirty(repo: Path) -> bool:
+    """Whether tracked files other than benchmark results (RESULT_PATHS) differ from HEAD."""
+    import subprocess
+
+    excluded = [f":(exclude){path}" for path in RESULT_PATHS]
+    status = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no", "--", ".",
+                             *excluded], capture_output=True, text=True)
+    return bool(status.stdout.strip())
 
 
 def run_record(command: str, repo: Path) -> dict:
@@ -51,4 +71,4 @@ def run_record(command: str, repo: Path) -> dict:
     return {"date": datetime.date.today().isoformat(),
             "machine": f"{platform.machine()}, {os.cpu_count()} CPU threads, no GPU used",
             "cpu_flags": cpu_flags(), "load_average": os.getloadavg()[0], "command": command,
-            "commit": git("rev-parse", "--short", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+            "commit": git("rev-parse", "--short", "HEAD"), "dirty": code_dirty(repo)}
