@@ -50,6 +50,7 @@ setup(
             "cvsd-eval = cvsd_model.cli.eval:main",
             "cvsd-bag = cvsd_ros.bag:main",
             "cvsd-demo = cvsd_ros.demo:main",
+            "cvsd-map = cvsd_ros.map_tool:main",
             "register_node = cvsd_ros.register_node:main",
         ],
     },

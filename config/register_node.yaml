@@ -34,7 +34,7 @@ register_node:
     tf_publish_rate: 10.0     # [Hz] re-broadcast of the last map -> odom between fixes
     tf_timeout: 0.2           # [s] the worker waits this long for TF at a query's stamp
     # --- inputs ---
-    map_path: ""              # prior map file (.pcd/.ply/.bin/.npy) loaded at configure; "" = wait for map_points
+    map_path: ""              # prior map file (.pcd/.ply/.bin/.npy) or a directory of PCD tiles, loaded at configure; "" = wait for map_points
     query_qos: auto           # auto (match the publishers: reliable unless one is best effort) | sensor_data | reliable
     max_scan_age: 2.0         # [s] drop queries older than this (node clock - stamp; 0 never drops); use_sim_time with bags
     # --- registration ---

@@ -27,6 +27,8 @@ __all__ = [
     "CloudReadError",
     "TransformReadError",
     "read_points",
+    "read_map",
+    "map_tile_files",
     "write_points",
     "read_transform",
     "ReferencePair",
@@ -99,6 +101,46 @@ def read_points(path: str | Path) -> np.ndarray:
     if points.shape[0] == 0:
         raise _fail(path, "cloud is empty (no finite points)")
     return np.ascontiguousarray(points)
+
+
+AUTOWARE_MAP_METADATA = "pointcloud_map_metadata.yaml"
+
+
+def map_tile_files(directory: str | Path) -> list[Path]:
+    """The PCD tiles of a tiled map directory, sorted by name: the files Autoware's
+    `pointcloud_map_metadata.yaml` lists (each `name.pcd: [x_min, y_min]`), or without it every
+    `*.pcd` in the directory (as many SLAM tools write their map in tiles)."""
+    directory = Path(directory)
+    metadata = directory / AUTOWARE_MAP_METADATA
+    if metadata.is_file():
+        import yaml
+
+        try:
+            data = yaml.safe_load(metadata.read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise _fail(metadata, f"unreadable tile metadata ({str(exc).splitlines()[0]})") from exc
+        if not isinstance(data, dict):
+            raise _fail(metadata, "tile metadata is not a mapping")
+        names = sorted(str(k) for k in data if str(k).lower().endswith(".pcd"))
+        if not names:
+            raise _fail(metadata, "tile metadata lists no .pcd file")
+        missing = [n for n in names if not (directory / n).is_file()]
+        if missing:
+            raise _fail(metadata, f"lists {len(missing)} tile(s) that are not there: {', '.join(missing[:3])}")
+        return [directory / n for n in names]
+    tiles = sorted(p for p in directory.iterdir() if p.is_file() and p.suffix.lower() == ".pcd")
+    if not tiles:
+        raise _fail(directory, "a map directory needs .pcd tiles (or an Autoware pointcloud_map_metadata.yaml)")
+    return tiles
+
+
+def read_map(path: str | Path) -> np.ndarray:
+    """A prior map as ``(N, 4) float32``: one cloud file (read_points), or a directory of PCD
+    tiles (map_tile_files) read as one map, tile after tile in name order."""
+    path = Path(path)
+    if path.is_dir():
+        return np.ascontiguousarray(np.concatenate([read_points(tile) for tile in map_tile_files(path)]))
+    return read_points(path)
 
 
 def _read_float_rows(path: Path, columns: int, what: str) -> np.ndarray:

@@ -18,10 +18,13 @@ A prepared map (`prior_map.SubmapMap`: its submaps with their local points and c
 - the checkpoint's identity for the cvsd backend: SHA-256 of its files' contents
   (`model.safetensors` and `config.json`), not its path or mtime; fpfh: none.
 
-An entry is one directory ``<key>/`` holding ``tensors.safetensors`` (every tensor: submap
-points, descriptor points / features / extras) and ``meta.json`` (format version, the key parts
-in clear, per-submap index / origin / bounds / descriptor sizes, the map's counts). Nothing is
-pickled. An entry is written into a temporary directory beside it and renamed into place, so
+An entry is one directory ``<key>/`` holding ``tensors.safetensors`` and ``meta.json`` (format
+version, the key parts in clear, per-submap index / origin / bounds / sizes, the map's counts).
+A map described once (cvsd_ros.map_description: fpfh) stores its description once (dense
+points and features) and each submap's superpoints as rows into its footprint, but no points:
+`load` lays the map's own points out again (the key's fingerprint is theirs) and checks the
+layout against the stored one. A map described submap by submap (cvsd) stores every submap's
+points and descriptors. Nothing is pickled. An entry is written into a temporary directory beside it and renamed into place, so
 a reader sees a whole entry or none; a crash leaves at most a ``.tmp-*`` directory, removed by
 the next save of that key.
 
@@ -32,7 +35,7 @@ describes the map again and `save` replaces the entry.
 
     cache = MapCache("~/.cache/cvsd_ros/maps")
     key = cache_key(map_fingerprint(points, settings), registrator)
-    prepared = cache.load(key)
+    prepared = cache.load(key, points)
     if prepared is None:
         prepared = build_map(points, settings, registrator)
         cache.save(key, prepared)
@@ -46,6 +49,7 @@ import os
 import shutil
 import tempfile
 import time
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -62,7 +66,7 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "MapCache", "CacheKey", "cache_key", "key
            "checkpoint_identity", "default_cache_dir"]
 
 FORMAT = "cvsd_ros.map_cache"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 TENSORS_FILE = "tensors.safetensors"
 META_FILE = "meta.json"
 _HASH_CHUNK = 1 << 20
@@ -116,7 +120,8 @@ def describe_modules(backend: Any) -> list[Path]:
     """The source files describing a map runs with `backend` (an instance or its class), whole:
     the backend's module and every cvsd_model
     module it imports, transitively (cvsd: network, backbone/*, heads, checkpoint, precision...;
-    fpfh: base, sampling), plus cvsd_ros/prior_map.py (the map's layout: what each submap holds).
+    fpfh: base, sampling), plus cvsd_ros/prior_map.py (the map's layout: what each submap holds)
+    and cvsd_ros/map_description.py (describing a map once, tile by tile).
     Derived from the imports, so a new helper of describing joins the key by itself."""
     import ast
     import importlib.util
@@ -152,7 +157,8 @@ def describe_modules(backend: Any) -> list[Path]:
                 for candidate in (package.joinpath(*parts).with_suffix(".py"), *inits):
                     if candidate.is_file():
                         todo.append(candidate)
-    seen.append(Path(__file__).resolve().parent / "prior_map.py")
+    here = Path(__file__).resolve().parent
+    seen += [here / "prior_map.py", here / "map_description.py"]
     return sorted(set(seen))
 
 
@@ -264,11 +270,13 @@ class MapCache:
 
     # -- reading ----------------------------------------------------------------------------
 
-    def load(self, key: CacheKey | str) -> SubmapMap | None:
+    def load(self, key: CacheKey | str, points: np.ndarray | None = None) -> SubmapMap | None:
         """The prepared map stored under `key`, or None (reason in `last_reason`). A CacheKey
-        is also checked part by part against the entry's metadata."""
+        is also checked part by part against the entry's metadata. An entry of a map described
+        once holds no points (they would be stored six times over): `points`, the map's own
+        (the key's fingerprint is theirs), are laid out again around the stored description."""
         try:
-            prepared = self._load(key)
+            prepared = self._load(key, points)
         except _Miss as miss:
             self.last_reason = str(miss)
             self.log(f"map cache: {self.last_reason}")
@@ -284,7 +292,7 @@ class MapCache:
         """Why the latest load missed, as a sentence for a log line ("" after a hit)."""
         return self.last_reason
 
-    def _load(self, key: CacheKey | str) -> SubmapMap:
+    def _load(self, key: CacheKey | str, points: np.ndarray | None) -> SubmapMap:
         from safetensors import SafetensorError
         from safetensors.torch import load_file
 
@@ -316,6 +324,8 @@ class MapCache:
             raise _Miss(f"entry {entry.name}: {TENSORS_FILE} is corrupt ({exc})") from None
         if meta.get("tensors_sha256") != _tensors_digest(tensor_path):
             raise _Miss(f"entry {entry.name}: {TENSORS_FILE} does not match the hash in {META_FILE}")
+        if "description" in meta:
+            return _restore_described_once(entry.name, meta, tensors, points)
         submaps = []
         for k, info in enumerate(meta["submaps"]):
             prefix = f"submap.{k}."
@@ -362,7 +372,10 @@ class MapCache:
             shutil.rmtree(stale, ignore_errors=True)
         tensors: dict[str, torch.Tensor] = {}
         submaps = []
-        for k, submap in enumerate(prepared.submaps):
+        extra_meta: dict[str, Any] = {}
+        if prepared.description is not None:
+            tensors, submaps, extra_meta = _described_once_tensors(prepared)
+        for k, submap in enumerate([] if prepared.description is not None else prepared.submaps):
             desc = submap.descriptors
             if desc is None:
                 raise ValueError(f"submap {submap.index} has no descriptors; describe the map before caching it")
@@ -389,6 +402,7 @@ class MapCache:
                 "map": {"fingerprint": prepared.fingerprint, "num_input_points": int(prepared.num_input_points),
                         "num_points": int(prepared.num_points), "describe_seconds": float(prepared.describe_seconds)},
                 "submaps": submaps,
+                **extra_meta,
             }
             (temporary / META_FILE).write_text(json.dumps(meta, indent=1) + "\n")
             for name in (TENSORS_FILE, META_FILE):
@@ -406,6 +420,71 @@ class MapCache:
             shutil.rmtree(temporary, ignore_errors=True)
             raise
         return entry
+
+
+def _described_once_tensors(prepared: SubmapMap) -> tuple[dict, list, dict]:
+    """A map described once: its description once, each submap's superpoints (rows into its
+    footprint) and layout; no points (the map has them) and no per-submap copies."""
+    description = prepared.description
+    tensors = {"description.points": description.points.contiguous(),
+               "description.codes": description.codes.contiguous()}
+    submaps = []
+    for k, submap in enumerate(prepared.submaps):
+        tensors[f"submap.{k}.superpoints"] = torch.from_numpy(np.ascontiguousarray(submap.superpoints, np.int32))
+        submaps.append({"index": int(submap.index), "origin": [float(v) for v in submap.origin],
+                        "bounds": [float(b) for b in submap.bounds], "num_rows": int(submap.rows.size),
+                        "num_superpoints": int(submap.superpoints.size)})
+    extra = {"description": {"centre": [float(v) for v in description.centre], "num_points": len(description),
+                             "feature_dim": int(description.codes.shape[1]),
+                             "num_input_points": int(description.num_input_points),
+                             "tile_size": float(description.tile_size), "margin": float(description.margin),
+                             "seconds": float(description.seconds)},
+             "layout": {"settings": dataclasses.asdict(prepared.settings) if prepared.settings else None,
+                        "min_points": int(prepared.min_points)}}
+    return tensors, submaps, extra
+
+
+def _restore_described_once(name: str, meta: dict, tensors: dict, points: np.ndarray | None) -> SubmapMap:
+    from cvsd_ros.map_description import MapDescription
+    from cvsd_ros.prior_map import MapSettings, build_map
+
+    if points is None:
+        raise _Miss(f"entry {name} holds a map described once: loading it needs the map's points")
+    layout = meta.get("layout", {})
+    if not layout.get("settings"):
+        raise _Miss(f"entry {name}: no map settings in {META_FILE}")
+    info = meta["description"]
+    for needed in ("description.points", "description.codes"):
+        if needed not in tensors:
+            raise _Miss(f"entry {name}: tensors missing ({needed})")
+    description = MapDescription(
+        centre=np.asarray(info["centre"], dtype=np.float64), points=tensors["description.points"],
+        codes=tensors["description.codes"], num_input_points=int(info["num_input_points"]),
+        tile_size=float(info["tile_size"]), margin=float(info["margin"]), seconds=float(info["seconds"]))
+    if description.points.ndim != 2 or description.points.shape[1] != 3 \
+            or description.codes.shape[0] != description.points.shape[0] \
+            or description.codes.dtype not in (torch.uint8, torch.int8):
+        raise _Miss(f"entry {name}: description shapes disagree")
+    superpoints = []
+    for k in range(len(meta["submaps"])):
+        value = tensors.get(f"submap.{k}.superpoints")
+        if value is None:
+            raise _Miss(f"entry {name}: tensors missing (submap.{k}.superpoints)")
+        superpoints.append(value.numpy().astype(np.int64))
+    settings = MapSettings(**layout["settings"])
+    try:
+        prepared = build_map(points, settings, None, str(meta["map"]["fingerprint"]), description=description,
+                             superpoints=superpoints, min_points=int(layout["min_points"]))
+    except ValueError as exc:
+        raise _Miss(f"entry {name}: does not fit this map ({exc})") from None
+    stored = [(s["index"], tuple(s["bounds"]), s["num_rows"]) for s in meta["submaps"]]
+    restored = [(s.index, tuple(s.bounds), int(s.rows.size)) for s in prepared.submaps]
+    if stored != restored:
+        raise _Miss(f"entry {name}: the map's layout differs from the stored one")
+    if prepared.num_points != int(meta["map"]["num_points"]):
+        raise _Miss(f"entry {name}: the map's points differ from the stored ones")
+    prepared.describe_seconds = float(meta["map"]["describe_seconds"])
+    return prepared
 
 
 class _Miss(Exception):

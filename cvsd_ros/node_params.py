@@ -68,7 +68,8 @@ class ParamSpec:
 
 NODE_PARAMETERS: dict[str, ParamSpec] = {
     "map_frame": ParamSpec(str, "Frame of the map and of every published pose."),
-    "map_path": ParamSpec(str, "Prior map file (.pcd, .ply, KITTI .bin, .npy) loaded at start; "
+    "map_path": ParamSpec(str, "Prior map file (.pcd, .ply, KITTI .bin, .npy), or a directory of PCD tiles "
+                               "(with or without Autoware's pointcloud_map_metadata.yaml), loaded at start; "
                                "empty: wait for a map on map_points."),
     "min_confidence": ParamSpec(float, "Registrations below this confidence publish no pose (diagnostics warn).",
                                 (0.0, 1.0), read_only=False),
@@ -328,6 +329,28 @@ def node_defaults(from_file: dict[str, Any], recipe: dict[str, Any], source: Pat
         elif name not in defaults:
             raise RegisterNodeError(f"{source}: no default for parameter {name!r}")
     return defaults
+
+
+def node_recipe_and_map_settings(params_file: Path | None = None) -> tuple[dict[str, Any], Any]:
+    """What register_node started with `params_file` (on top of its defaults file) describes a
+    map with: the recipe overrides (recipe_file, then the files' recipe.* keys and backend /
+    checkpoint) and the MapSettings. `cvsd-map prepare` uses them, so that its entry carries the
+    key the node computes."""
+    from cvsd_ros.prior_map import MapSettings
+
+    # As the node: its defaults file declares every parameter, a user's params file overrides some.
+    source = default_params_file()
+    from_file = read_params_file(source)
+    if params_file is not None:
+        from_file.update(read_params_file(Path(params_file)))
+    full = recipe_values(resolve_recipe_file(str(from_file.get("recipe_file", ""))))
+    defaults = node_defaults(from_file, full, source)
+    recipe = {key: from_file.get(RECIPE_PREFIX + key, value) for key, value in recipe_defaults(full).items()}
+    recipe.update({key: defaults[name] for name, key in RECIPE_ALIASES.items()})
+    settings = MapSettings(voxel_size=float(defaults["map_voxel_size"]), submap_size=float(defaults["submap_size"]),
+                           submap_overlap=float(defaults["submap_overlap"]),
+                           min_submap_points=int(defaults["min_submap_points"]))
+    return recipe, settings
 
 
 def check_choice(name: str, value: str, choices) -> None:

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import hashlib
 import math
+import threading
 import time
-from dataclasses import dataclass, replace
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -23,8 +25,12 @@ from cvsd_model import sampling
 from cvsd_model.registration import Registrator
 from cvsd_ros.tracking import SearchRegion
 
+# Full descriptors of this many submaps stay gathered (a registration fallback registers the few
+# best places' submaps, usually the same ones for consecutive scans).
+MATERIALIZED_SUBMAPS = 8
+
 __all__ = ["MapSettings", "Submap", "SubmapMap", "voxel_downsample", "split_into_submaps", "map_fingerprint",
-           "Cancelled", "build_map"]
+           "Cancelled", "build_map", "describe_submaps"]
 
 
 @dataclass(frozen=True)
@@ -69,7 +75,9 @@ class Submap:
     origin: np.ndarray          # (3,) float64, map-frame position of the local frame's origin
     bounds: tuple[float, float, float, float]   # xmin, ymin, xmax, ymax of the tile, map frame
     points: np.ndarray          # (M, 4) float32, local frame
-    descriptors: Any = None     # cvsd_model Descriptors, local frame
+    descriptors: Any = None     # cvsd_model Descriptors, local frame (described once: superpoints only)
+    rows: Optional[np.ndarray] = None         # described once: the map description's rows in the tile
+    superpoints: Optional[np.ndarray] = None  # described once: indices into `rows` of the superpoints
 
     def distance_xy(self, x: float, y: float) -> float:
         """XY distance from (x, y) to this tile's footprint (0 inside)."""
@@ -88,6 +96,41 @@ class SubmapMap:
     num_points: int             # after downsampling
     submaps: list[Submap]
     describe_seconds: float = 0.0
+    description: Any = None     # cvsd_ros.map_description.MapDescription when described once
+    settings: Optional[MapSettings] = None    # how it was laid out (a map cache entry re-lays it out)
+    min_points: int = 1         # the recipe's min_points when it was described
+    reduced: Optional[np.ndarray] = field(default=None, repr=False)  # the downsampled map, until described
+
+    @property
+    def described(self) -> bool:
+        """Whether every submap has its descriptors (a map answers before: see the relocalizer)."""
+        return bool(self.submaps) and all(s.descriptors is not None for s in self.submaps)
+    _materialized: "OrderedDict[int, Any]" = field(default_factory=OrderedDict, repr=False)
+
+    def descriptors_of(self, submap: Submap) -> Any:
+        """A submap's full Descriptors (superpoints and dense points / features). A map
+        described once holds them once for the whole map; a submap's are gathered on demand,
+        and only the last few are kept (each copies its rows)."""
+        if submap.rows is None or self.description is None:
+            return submap.descriptors
+        key = id(submap)
+        with self._lock:
+            if key in self._materialized:
+                self._materialized.move_to_end(key)
+                return self._materialized[key]
+        described = self.description.descriptors(submap.rows, submap.superpoints, submap.origin)
+        with self._lock:
+            self._materialized[key] = described
+            while len(self._materialized) > MATERIALIZED_SUBMAPS:
+                self._materialized.popitem(last=False)
+        return described
+
+    @property
+    def _lock(self) -> threading.Lock:
+        lock = self.__dict__.get("_materialize_lock")
+        if lock is None:
+            lock = self.__dict__.setdefault("_materialize_lock", threading.Lock())
+        return lock
 
     def nearest(self, x: float, y: float) -> Submap:
         """The submap whose centre is nearest (x, y): the one that holds a scan taken there."""
@@ -149,21 +192,31 @@ def split_into_submaps(points: np.ndarray, settings: MapSettings) -> list[Submap
     xy = points[:, :2].astype(np.float64)
     x_starts = _tile_starts(lo[0], hi[0], size, stride)
     y_starts = _tile_starts(lo[1], hi[1], size, stride)
+    # One sort by x, and by y within each column of tiles: each tile reads its slice instead of
+    # testing every point (686 tiles x 5 M points took a minute on a 1 km map).
+    by_x = np.argsort(xy[:, 0], kind="stable")
+    xs = xy[by_x, 0]
 
-    def inside(values: np.ndarray, start: float, far_edge: float | None) -> np.ndarray:
+    def span(sorted_values: np.ndarray, start: float, last: bool, far_edge: float) -> tuple[int, int]:
         # Half-open tiles; the last tile on an axis is closed at the map's far edge instead.
-        return (values >= start) & ((values <= far_edge) if far_edge is not None else (values < start + size))
+        first = int(np.searchsorted(sorted_values, start, side="left"))
+        end = int(np.searchsorted(sorted_values, far_edge if last else start + size, side="right" if last else "left"))
+        return first, end
 
     for i, x0 in enumerate(x_starts):
-        in_x = inside(xy[:, 0], x0, hi[0] if i == len(x_starts) - 1 else None)
-        if not in_x.any():
+        a, b = span(xs, x0, i == len(x_starts) - 1, hi[0])
+        if b <= a:
             continue
+        column = by_x[a:b]
+        by_y = column[np.argsort(xy[column, 1], kind="stable")]
+        ys = xy[by_y, 1]
         for j, y0 in enumerate(y_starts):
-            mask = in_x & inside(xy[:, 1], y0, hi[1] if j == len(y_starts) - 1 else None)
-            if mask.sum() < settings.min_submap_points:
+            c, d = span(ys, y0, j == len(y_starts) - 1, hi[1])
+            if d - c < settings.min_submap_points:
                 continue
+            rows = np.sort(by_y[c:d])     # the map's own order, as a mask would keep it
             centre = np.array([x0 + size / 2, y0 + size / 2, 0.0])
-            submaps.append(_make_submap(len(submaps), points[mask], centre, (x0, y0, x0 + size, y0 + size)))
+            submaps.append(_make_submap(len(submaps), points[rows], centre, (x0, y0, x0 + size, y0 + size)))
     return submaps
 
 
@@ -186,11 +239,19 @@ class Cancelled(Exception):
 
 
 def build_map(points: np.ndarray, settings: MapSettings, registrator: Registrator,
-              fingerprint: str | None = None, cancelled: Callable[[], bool] = lambda: False) -> SubmapMap:
+              fingerprint: str | None = None, cancelled: Callable[[], bool] = lambda: False,
+              description: Any = None, superpoints: Optional[list] = None, describe: bool = True,
+              workers: int = 1, progress: Callable[[int, int], None] | None = None,
+              min_points: int | None = None) -> SubmapMap:
     """Downsample, split and describe a map (the slow step: run it once per map).
 
+    A backend with a describe margin (fpfh) describes the whole map once
+    (cvsd_ros.map_description) and each submap indexes into it; `description` passes one made
+    before (the map cache's), `workers` processes share the tiles. Other backends (cvsd) describe
+    submap by submap. describe=False: the layout only (no descriptors yet; see `describe_submaps`).
+
     Raises ValueError when the map has no finite points or no submap large enough to describe,
-    Cancelled when `cancelled()` turns true between two submaps.
+    Cancelled when `cancelled()` turns true between two submaps or tiles.
     """
     points = np.asarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] < 3:
@@ -208,22 +269,79 @@ def build_map(points: np.ndarray, settings: MapSettings, registrator: Registrato
             f"the map has no submap with at least {settings.min_submap_points} points "
             f"({reduced.shape[0]} points after {settings.voxel_size} m voxels)"
         )
-    described, failures = [], []
-    for submap in submaps:
-        if cancelled():
-            raise Cancelled("map description abandoned")
-        try:
-            submap.descriptors = registrator.describe(submap.points)
-        except ValueError as exc:  # e.g. a sparse edge tile: too few points for the backend
-            failures.append(f"submap {submap.index}: {exc}")
-            continue
-        described.append(replace(submap, index=len(described)))
-    if not described:
-        raise ValueError(f"no submap of the map could be described ({failures[0]})")
-    return SubmapMap(
+    prepared = SubmapMap(
         fingerprint=fingerprint or map_fingerprint(points, settings),
         num_input_points=int(points.shape[0]),
         num_points=int(reduced.shape[0]),
-        submaps=described,
-        describe_seconds=time.perf_counter() - start,
+        submaps=submaps,
+        settings=settings,
+        reduced=reduced,
     )
+    if describe or description is not None:
+        describe_submaps(prepared, reduced, registrator, cancelled=cancelled, description=description,
+                         superpoints=superpoints, workers=workers, progress=progress, min_points=min_points)
+        prepared.reduced = None
+    prepared.describe_seconds = time.perf_counter() - start
+    return prepared
+
+
+def describe_submaps(prepared: SubmapMap, reduced: np.ndarray, registrator: Registrator,
+                     cancelled: Callable[[], bool] = lambda: False, description: Any = None,
+                     superpoints: Optional[list] = None, workers: int = 1,
+                     progress: Callable[[int, int], None] | None = None, min_points: int | None = None) -> SubmapMap:
+    """Give a laid-out map its descriptors (in place; submaps that cannot be described go).
+
+    reduced: the map after its voxel downsampling (the points the submaps were split from).
+    description / superpoints: made before (the map cache's), reused instead of describing; then
+    `registrator` may be None (with the recipe's `min_points`) as long as they fit the layout."""
+    from cvsd_ros.map_description import can_describe_once, describe_map, submap_rows
+
+    min_points = registrator.config.min_points if registrator is not None else int(min_points or 1)
+    prepared.min_points = min_points
+    described, failures = [], []
+    description_given = description is not None
+    if description is not None or can_describe_once(registrator.backend):
+        if description is None:
+            description = describe_map(reduced, registrator, workers=workers, progress=progress,
+                                       cancelled=cancelled)
+        all_rows = submap_rows(description.xy(), [s.bounds for s in prepared.submaps])
+        usable = [(s, r) for s, r in zip(prepared.submaps, all_rows) if s.points.shape[0] >= min_points and r.size]
+        failures += [f"submap {s.index}: {s.points.shape[0]} points, the recipe needs at least {min_points}"
+                     for s, r in zip(prepared.submaps, all_rows) if s.points.shape[0] < min_points or not r.size]
+        # Superpoints stored with the description (the map cache's) are reused when they belong
+        # to this layout: FPS over every submap is the slow part of restoring a map.
+        reuse = superpoints is not None and len(superpoints) == len(usable) and all(
+            len(sp) and int(np.max(sp)) < r.size for sp, (_, r) in zip(superpoints, usable))
+        for k, (submap, rows) in enumerate(usable):
+            if cancelled():
+                raise Cancelled("map description abandoned")
+            if reuse:
+                chosen = np.asarray(superpoints[k], dtype=np.int64)
+            elif registrator is None:
+                raise ValueError("the stored superpoints do not fit this map's layout")
+            else:
+                shift = torch.from_numpy(description.centre - submap.origin)
+                local = description.points.index_select(0, torch.from_numpy(rows)).to(torch.float64) + shift
+                chosen = registrator.backend.superpoint_index(local).numpy()
+            described.append(replace(submap, index=len(described), rows=rows, superpoints=chosen,
+                                     descriptors=description.superpoint_descriptors(rows, chosen, submap.origin)))
+            if progress and description_given:
+                progress(k + 1, len(usable))
+        prepared.description = description
+    else:
+        for done, submap in enumerate(prepared.submaps, 1):
+            if cancelled():
+                raise Cancelled("map description abandoned")
+            try:
+                submap.descriptors = registrator.describe(submap.points)
+            except ValueError as exc:  # e.g. a sparse edge tile: too few points for the backend
+                failures.append(f"submap {submap.index}: {exc}")
+                continue
+            described.append(replace(submap, index=len(described)))
+            if progress:
+                progress(done, len(prepared.submaps))
+    if not described:
+        raise ValueError(f"no submap of the map could be described ({failures[0] if failures else 'none'})")
+    prepared.submaps = described
+    prepared._materialized.clear()
+    return prepared

@@ -88,7 +88,7 @@ from std_msgs.msg import Float32, Header
 from std_srvs.srv import Trigger
 
 from cvsd_model.config import ConfigError, load_config
-from cvsd_model.io import CloudReadError, read_points
+from cvsd_model.io import CloudReadError, read_map
 from cvsd_model.registration import Registrator
 from cvsd_ros.bev_search import BevSettings
 from cvsd_ros.pointcloud2 import PointCloud2Error, cloud_to_array, stamp_to_ns
@@ -248,8 +248,8 @@ class RegisterNode(LifecycleNode):
         except ValueError as exc:
             raise RegisterNodeError(f"invalid parameters: {exc}") from exc
         map_path = self._value("map_path")
-        if map_path and not Path(map_path).expanduser().is_file():
-            raise RegisterNodeError(f"parameter map_path: no map file {map_path!r}")
+        if map_path and not (Path(map_path).expanduser().is_file() or Path(map_path).expanduser().is_dir()):
+            raise RegisterNodeError(f"parameter map_path: no map file or tile directory {map_path!r}")
 
     def _resolve_tf_needs(self) -> None:
         """Decide the extrinsic and odometry sources; TF features without tf2_ros fail here, once."""
@@ -343,8 +343,10 @@ class RegisterNode(LifecycleNode):
         map_path = self._value("map_path")
         if map_path:
             try:
-                points = read_points(Path(map_path).expanduser())
-                self.relocalizer.load_map(points, source=map_path)
+                points = read_map(Path(map_path).expanduser())
+                # Answers queries once its points and place index are ready; describing (for
+                # the registration fallback) continues in the map worker after activation.
+                self.relocalizer.load_map(points, source=map_path, background=self._start_worker)
             except (CloudReadError, ValueError) as exc:
                 raise RegisterNodeError(f"parameter map_path: {exc}") from exc
         config = self.registrator.config

@@ -22,9 +22,9 @@ that tests can drive it directly:
   that agrees with the prediction wins, then the most confident; every pose tried is kept as a
   ranked candidate. Poses are reported for the base frame (``T_map_sensor * T_base_sensor^-1``)
   and, with odometry, as ``map -> odom``.
-- **Covariance** (`pose_covariance`, `covariance_at_base`; verified poses: the point-to-plane
-  information of cvsd_model.verify.information_covariance, so an unconstrained direction gets a
-  large variance): see their docstrings.
+- **Covariance** (cvsd_ros.pose_covariance; verified poses: the point-to-plane information of
+  cvsd_model.verify.information_covariance, so an unconstrained direction gets a large
+  variance): see their docstrings.
 - **Workers** (`Relocalizer.start`/`submit_query`/`submit_map`): one thread registers queries,
   another prepares maps, so a new map is described in the background while the current one
   keeps serving. Queries go into a slot of size one: a new query replaces the waiting one
@@ -45,9 +45,10 @@ import numpy as np
 import torch
 
 from cvsd_model.registration import Registrator, RegistrationResult
-from cvsd_ros.prior_map import (Cancelled, MapSettings, Submap, SubmapMap, build_map, map_fingerprint,
+from cvsd_ros.prior_map import (Cancelled, MapSettings, Submap, SubmapMap, build_map, describe_submaps, map_fingerprint,
                                 split_into_submaps, voxel_downsample)
 from cvsd_model.verify import distinct, distinct_matrix, exclusive_confidence, information_covariance
+from cvsd_ros.pose_covariance import MAX_VARIANCE, CovarianceFloor, covariance_at_base, pose_covariance
 from cvsd_ros.tracking import Hint, SearchPolicy, SearchRegion, SearchSettings, se3_inverse
 
 __all__ = [
@@ -74,115 +75,6 @@ __all__ = [
 ]
 
 MODES = ("continuous", "on_demand")
-
-# Residual standard deviation never taken below this [m]: on noise-free (simulated) data the
-# LGR residuals can be ~0 and a zero covariance would claim impossible certainty.
-RESIDUAL_SIGMA_FLOOR_M = 0.01
-# Largest variance reported in any direction [m^2 or rad^2]: a direction the inliers do not
-# constrain (e.g. rotation about a line of collinear inliers) gets this instead of infinity.
-MAX_VARIANCE = 1.0e4
-
-
-# ----------------------------------------------------------------------------- covariance
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(K, 3) -> (K, 3, 3) cross-product matrices [v]x."""
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
-@dataclass(frozen=True)
-class CovarianceFloor:
-    """Standard deviations added (as variances) to every reported pose covariance.
-
-    The inlier model of `pose_covariance` sees only the residuals of the correspondences it was
-    given; it cannot see a map that is itself off by a few centimetres, superpoints that sit on
-    different physical points in the two clouds, or the correlation between nearby residuals.
-    Adding position_m^2 (x, y, z) and rotation_rad^2 (roll, pitch, yaw) keeps the reported
-    uncertainty from falling below what such errors make possible (checked against real errors
-    by bench/covariance.py, docs/benchmarks_history.md, Covariance).
-    """
-
-    position_m: float = 0.0
-    rotation_rad: float = 0.0
-
-    def __post_init__(self) -> None:
-        for name in ("position_m", "rotation_rad"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"covariance floor {name} must be a finite value >= 0, got {value}")
-
-    def variances(self) -> np.ndarray:
-        return np.array([self.position_m**2] * 3 + [self.rotation_rad**2] * 3)
-
-
-def pose_covariance(source_points: np.ndarray, target_points: np.ndarray, transform: np.ndarray,
-                    floor: CovarianceFloor | None = None) -> np.ndarray:
-    """6 x 6 covariance of the pose `transform` (T_map_query) from its inlier correspondences.
-
-    Model (Gauss-Newton / Cramer-Rao under i.i.d. isotropic Gaussian residuals): inlier pair i
-    is a query-frame point p_i and a map-frame point q_i with q_i = R p_i + t + e_i,
-    e_i ~ N(0, sigma^2 I). Perturb the pose by a translation dt (map axes) and a rotation phi
-    (map axes, about the sensor position t), the parameterisation of ROS
-    PoseWithCovariance (x, y, z, rotation about X, Y, Z, all in the header frame):
-
-        q_i ~ exp([phi]x) R p_i + t + dt   ->   J_i = [ I_3 | -[R p_i]x ]          (3 x 6)
-
-    sigma^2 is estimated from the residuals r_i = q_i - (R p_i + t):
-    sigma^2 = sum |r_i|^2 / (3K - 6), floored at RESIDUAL_SIGMA_FLOOR_M^2, and
-
-        Cov = sigma^2 (sum_i J_i^T J_i)^-1.
-
-    So translation uncertainty falls as 1/K and rotation uncertainty also with the inliers'
-    spread around the sensor (lever arm). Directions the inliers do not constrain (fewer than
-    three inliers, or collinear ones) get MAX_VARIANCE instead of infinity. The residuals of
-    nearby superpoint pairs are not truly independent, so treat the result as optimistic: it
-    ranks good and poor alignments, and is not a calibrated error bound on its own; `floor`
-    (see CovarianceFloor) adds the error sources it cannot see.
-    Returns row-major (6, 6) float64, order x, y, z, rx, ry, rz [m^2, rad^2].
-    """
-    p = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
-    q = np.asarray(target_points, dtype=np.float64).reshape(-1, 3)
-    if p.shape != q.shape:
-        raise ValueError(f"inlier source/target shapes differ: {p.shape} vs {q.shape}")
-    count = p.shape[0]
-    floor_variances = floor.variances() if floor is not None else np.zeros(6)
-    if count < 3:
-        return np.diag(np.minimum([MAX_VARIANCE] * 6 + floor_variances, MAX_VARIANCE))
-    R, t = np.asarray(transform, dtype=np.float64)[:3, :3], np.asarray(transform, dtype=np.float64)[:3, 3]
-    lever = p @ R.T                       # R p_i: inlier positions relative to the sensor, map axes
-    residuals = q - (lever + t)
-    sigma2 = max(float((residuals**2).sum()) / max(3 * count - 6, 1), RESIDUAL_SIGMA_FLOOR_M**2)
-    J = np.concatenate([np.broadcast_to(np.eye(3), (count, 3, 3)), -_skew(lever)], axis=2)  # (K, 3, 6)
-    information = np.einsum("kai,kaj->ij", J, J)
-    eigenvalues, eigenvectors = np.linalg.eigh(information)
-    # Tiny eigenvalues are unconstrained directions: their variance is capped, not infinite.
-    variances = np.minimum(sigma2 / np.maximum(eigenvalues, sigma2 / MAX_VARIANCE), MAX_VARIANCE)
-    covariance = (eigenvectors * variances) @ eigenvectors.T + np.diag(floor_variances)
-    return (covariance + covariance.T) / 2
-
-
-def covariance_at_base(covariance: np.ndarray, T_map_sensor: np.ndarray, T_map_base: np.ndarray) -> np.ndarray:
-    """Move a pose covariance (pose_covariance's parameterisation: map-axis translation, rotation
-    about the pose's own origin) from the sensor to the base frame rigidly attached to it.
-
-    Rotating the rigid pair by phi about the sensor moves the base by phi x r, r = t_base - t_sensor
-    (map axes); so d(t_base) = dt - [r]x phi, the rotation is the same, and Cov_base = J Cov J^T
-    with J = [[I, -[r]x], [0, I]].
-    """
-    r = np.asarray(T_map_base, dtype=np.float64)[:3, 3] - np.asarray(T_map_sensor, dtype=np.float64)[:3, 3]
-    J = np.eye(6)
-    J[:3, 3:] = -_skew(r[None])[0]
-    out = J @ np.asarray(covariance, dtype=np.float64) @ J.T
-    return (out + out.T) / 2
-
-
-# ----------------------------------------------------------------------------- results
-
 
 @dataclass(frozen=True)
 class SearchBudget:
@@ -323,6 +215,7 @@ class RelocalizerStats:
     map_submaps: int = 0
     map_describe_seconds: float = 0.0
     map_describing: bool = False      # a map is being prepared (the current one keeps serving)
+    map_descriptors: str = "none"     # the current map's descriptors: pending | describing | ready | failed
     last_confidence: float = float("nan")
     last_inliers: int = 0
     last_registration_seconds: float = float("nan")
@@ -419,6 +312,7 @@ class Relocalizer:
         self._wake = threading.Condition(self._lock)
         self._query_slot: QueryJob | None = None
         self._map_slot: tuple[np.ndarray, str] | None = None
+        self._describe_slot: tuple | None = None  # (map, cache key, source): describe after installing
         self._relocalize_requested = False
         self._tickets: list[RelocalizeTicket] = []
         self._busy = False
@@ -505,11 +399,16 @@ class Relocalizer:
 
     # -- synchronous work (worker threads, or tests) ----------------------------------------
 
-    def load_map(self, points: np.ndarray, source: str = "") -> SubmapMap:
+    def load_map(self, points: np.ndarray, source: str = "", background: bool = False) -> SubmapMap:
         """Prepare and install a map now; unchanged maps (same fingerprint) are not redone, and
         with a map_cache a map described before (same points, settings, recipe, checkpoint) is
         read from disk instead of being described again. The current map keeps serving queries
-        until the new one is ready."""
+        until the new one is ready.
+
+        The map answers queries as soon as its points, BEV index and fine-stage target are
+        ready: the place search and the fine stage need no map descriptor. Describing (for the
+        registration fallback) follows, here (background=False) or in the map worker
+        (background=True: this returns first), and the result goes to the map cache."""
         points = np.asarray(points, dtype=np.float32)
         fingerprint = map_fingerprint(points, self.map_settings)
         current = self._map
@@ -524,17 +423,10 @@ class Relocalizer:
                 from cvsd_ros.map_cache import cache_key
 
                 key = cache_key(fingerprint, self.registrator)
-                prepared = self.map_cache.load(key)
+                prepared = self.map_cache.load(key, points)
                 cached = prepared is not None
             if prepared is None:
-                prepared = build_map(points, self.map_settings, self.registrator, fingerprint,
-                                     cancelled=lambda: self._closed)
-                if self.map_cache is not None:
-                    try:
-                        self.map_cache.save(key, prepared)
-                    except OSError as exc:  # a full or read-only disk costs a describe next time, nothing more
-                        with self._lock:
-                            self._stats.last_error = f"map cache: cannot write: {exc}"
+                prepared = build_map(points, self.map_settings, self.registrator, fingerprint, describe=False)
         except Cancelled:
             raise
         except Exception as exc:
@@ -572,9 +464,50 @@ class Relocalizer:
             self._stats.map_points = prepared.num_points
             self._stats.map_submaps = len(prepared.submaps)
             self._stats.map_describe_seconds = prepared.describe_seconds
+            self._stats.map_descriptors = "ready" if prepared.described else "pending"
             if self._stats.state in ("waiting_for_map", "describing_map"):
                 self._stats.state = "waiting_for_query"
+        if not prepared.described:
+            job = (prepared, key if self.map_cache is not None else None, source)
+            if background:
+                with self._wake:
+                    self._describe_slot = job
+                    self._wake.notify_all()
+            else:
+                self._describe(*job)
         return prepared
+
+    def _describe(self, prepared: SubmapMap, key: Any, source: str) -> None:
+        """Describe an installed map (the registration fallback's descriptors) and cache it.
+        Abandoned when the relocalizer stops or another map replaced this one."""
+        began = time.perf_counter()
+        with self._lock:
+            self._stats.map_descriptors = "describing"
+        try:
+            describe_submaps(prepared, prepared.reduced, self.registrator,
+                             cancelled=lambda: self._closed or self._map is not prepared)
+        except Cancelled:
+            return
+        except Exception as exc:  # the map still answers through the place search and the fine stage
+            with self._lock:
+                self._stats.map_errors += 1
+                self._stats.map_descriptors = "failed"
+                self._stats.last_error = f"map{(' ' + source) if source else ''}: describing: {exc}"
+            return
+        prepared.reduced = None
+        prepared.describe_seconds += time.perf_counter() - began
+        if key is not None:
+            try:
+                self.map_cache.save(key, prepared)
+            except OSError as exc:  # a full or read-only disk costs a describe next time, nothing more
+                with self._lock:
+                    self._stats.last_error = f"map cache: cannot write: {exc}"
+        with self._lock:
+            if self._map is prepared:
+                self._screen_index = None
+                self._stats.map_submaps = len(prepared.submaps)
+                self._stats.map_describe_seconds = prepared.describe_seconds
+                self._stats.map_descriptors = "ready"
 
     def _search_submaps(self, current: SubmapMap, region: SearchRegion, query) -> list[Submap]:
         """The submaps to register: those in the region; with a prediction (tracking) the one
@@ -830,7 +763,9 @@ class Relocalizer:
             wide_after_places = (verifying and bev is not None and region.reason != "tracking"
                                  and any(kind == "place" for _, _, kind in starts)
                                  and not bev.is_narrow(job.points[:, :3] @ job.T_base_sensor[:3, :3].T))
-            if not settled and fits() and not wide_after_places:
+            if not settled and not current.described:
+                failures.append("the map's descriptors are not ready yet (describing); no registration fallback")
+            if not settled and fits() and not wide_after_places and current.described:
                 if query is None:
                     query = self.registrator.describe(job.points, role="source")
                 lap("describe")
@@ -854,7 +789,7 @@ class Relocalizer:
                     continue  # not within the time budget: answer with what was verified
                 began = time.perf_counter()
                 try:
-                    result = self.registrator.register(query, submap.descriptors, verify_pose=False)
+                    result = self.registrator.register(query, current.descriptors_of(submap), verify_pose=False)
                 except ValueError as exc:  # e.g. no correspondences with this tile
                     failures.append(str(exc))
                     continue
@@ -935,6 +870,18 @@ class Relocalizer:
         if self._threads:
             return
         self._closed = False
+        with self._wake:
+            # A map installed but not described (stopped while describing, or loaded with
+            # background=True before the workers ran) is described by the map worker now.
+            current = self._map
+            if current is not None and not current.described and current.reduced is not None \
+                    and self._describe_slot is None:
+                key = None
+                if self.map_cache is not None:
+                    from cvsd_ros.map_cache import cache_key
+
+                    key = cache_key(current.fingerprint, self.registrator)
+                self._describe_slot = (current, key, "")
         self._threads = [threading.Thread(target=self._run_queries, name="relocalizer", daemon=True),
                          threading.Thread(target=self._run_maps, name="relocalizer-map", daemon=True)]
         for thread in self._threads:
@@ -947,6 +894,7 @@ class Relocalizer:
             self._closed = True
             self._query_slot = None
             self._map_slot = None
+            self._describe_slot = None
             tickets, self._tickets = self._tickets, []
             self._wake.notify_all()
         for ticket in tickets:
@@ -1014,7 +962,7 @@ class Relocalizer:
         for a map that has not arrived does not count as work. True if idle in time."""
         deadline = time.monotonic() + timeout
         with self._wake:
-            while (self._busy or self._map_busy or self._map_slot is not None
+            while (self._busy or self._map_busy or self._map_slot is not None or self._describe_slot is not None
                    or (self._query_slot is not None and self._map is not None)):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -1025,12 +973,24 @@ class Relocalizer:
     def _run_maps(self) -> None:
         while True:
             with self._wake:
-                while not self._closed and self._map_slot is None:
+                while not self._closed and self._map_slot is None and self._describe_slot is None:
                     self._wake.wait()
                 if self._closed:
                     return
-                (points, source), self._map_slot = self._map_slot, None
                 self._map_busy = True
+                if self._map_slot is None:  # describe a map installed before (load_map(background=True))
+                    describe, self._describe_slot = self._describe_slot, None
+                else:
+                    describe = None
+                    (points, source), self._map_slot = self._map_slot, None
+            if describe is not None:
+                try:
+                    self._describe(*describe)
+                finally:
+                    with self._wake:
+                        self._map_busy = False
+                        self._wake.notify_all()
+                continue
             try:
                 try:
                     prepared = self.load_map(points, source)

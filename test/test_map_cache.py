@@ -1,6 +1,7 @@
 """cvsd_ros.map_cache: round trip, keys, damaged entries, atomic replacement."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -20,9 +21,21 @@ FAST = {"matching.num_superpoints": 256, "matching.top_k": 128, "fpfh.voxel_size
         "ransac.num_hypotheses": 500, "lgr.iterations": 10}
 
 
-@pytest.fixture(scope="module")
-def registrator() -> Registrator:
-    return Registrator(**FAST)
+# FPFH describes a map once (cvsd_ros.map_description); a range limit makes the recipe describe
+# submap by submap, the path of backends that cannot describe a map in pieces (cvsd). Both
+# entry formats are checked.
+PER_SUBMAP = {"fpfh.max_range": 1000.0}
+
+
+@pytest.fixture(scope="module", params=["described_once", "per_submap"])
+def registrator(request) -> Registrator:
+    built = Registrator(**recipe(request.param))
+    built.test_recipe = request.param
+    return built
+
+
+def recipe(kind: str, **override) -> dict:
+    return {**FAST, **(PER_SUBMAP if kind == "per_submap" else {}), **override}
 
 
 @pytest.fixture(scope="module")
@@ -43,40 +56,57 @@ def assert_same_map(a, b) -> None:
     assert (a.fingerprint, a.num_input_points, a.num_points) == (b.fingerprint, b.num_input_points, b.num_points)
     assert a.describe_seconds == pytest.approx(b.describe_seconds)
     assert len(a.submaps) == len(b.submaps)
+    assert (a.description is None) == (b.description is None)
+    if a.description is not None:
+        assert torch.equal(a.description.points, b.description.points)
+        assert torch.equal(a.description.codes, b.description.codes)
+        np.testing.assert_array_equal(a.description.centre, b.description.centre)
     for s, t in zip(a.submaps, b.submaps):
         assert s.index == t.index
         np.testing.assert_array_equal(s.origin, t.origin)
         assert s.bounds == t.bounds
         np.testing.assert_array_equal(s.points, t.points)
         assert s.points.dtype == t.points.dtype == np.float32
-        assert torch.equal(s.descriptors.points, t.descriptors.points)
-        assert torch.equal(s.descriptors.features, t.descriptors.features)
-        assert s.descriptors.num_input_points == t.descriptors.num_input_points
-        assert sorted(s.descriptors.extras) == sorted(t.descriptors.extras)
-        for name in s.descriptors.extras:
-            assert torch.equal(s.descriptors.extras[name], t.descriptors.extras[name])
+        full_s, full_t = a.descriptors_of(s), b.descriptors_of(t)
+        for one, other in ((s.descriptors, t.descriptors), (full_s, full_t)):
+            assert torch.equal(one.points, other.points)
+            assert torch.equal(one.features, other.features)
+            assert one.num_input_points == other.num_input_points
+            assert sorted(one.extras) == sorted(other.extras)
+            for name in one.extras:
+                assert torch.equal(one.extras[name], other.extras[name])
 
 
 def test_round_trip_equal_and_registers_the_same(tmp_path, map_points, prepared, registrator):
     cache = MapCache(tmp_path / "maps")
     key = cache_key(map_fingerprint(map_points, SETTINGS), registrator)
-    assert cache.load(key) is None and "no entry" in cache.last_reason
+    assert cache.load(key, map_points) is None and "no entry" in cache.last_reason
     entry = cache.save(key, prepared)
     assert entry == tmp_path / "maps" / key.digest
     assert sorted(p.name for p in entry.iterdir()) == ["meta.json", "tensors.safetensors"]
-    loaded = cache.load(key)
+    loaded = cache.load(key, map_points)
     assert loaded is not None and cache.last_reason == ""
     assert_same_map(prepared, loaded)
     # The loaded descriptors are usable as they are: the same registration result.
     query = prepared.submaps[0].points
-    a = registrator.register(query, prepared.submaps[0].descriptors)
-    b = registrator.register(query, loaded.submaps[0].descriptors)
+    a = registrator.register(query, prepared.descriptors_of(prepared.submaps[0]))
+    b = registrator.register(query, loaded.descriptors_of(loaded.submaps[0]))
     np.testing.assert_array_equal(a.transform, b.transform)
+    if prepared.description is not None:  # no points in the entry: they come from the map again
+        assert cache.load(key) is None and "needs the map's points" in cache.last_reason
+        assert "submap.0.points" not in safetensors_names(entry)
     # The metadata is plain JSON with the key parts in clear.
     meta = json.loads((entry / "meta.json").read_text())
     assert meta["key"]["map_fingerprint"] == map_fingerprint(map_points, SETTINGS)
     assert meta["key"]["recipe"]["matching.num_superpoints"] == 256
     assert meta["key"]["checkpoint"] is None
+
+
+def safetensors_names(entry: Path) -> set[str]:
+    from safetensors import safe_open
+
+    with safe_open(str(entry / "tensors.safetensors"), "pt") as f:
+        return set(f.keys())
 
 
 def test_key_changes_with_points_settings_recipe_and_not_otherwise(map_points, registrator):
@@ -90,12 +120,12 @@ def test_key_changes_with_points_settings_recipe_and_not_otherwise(map_points, r
     assert cache_key(map_fingerprint(map_points, other_settings), registrator).digest != base.digest
     for override in ({"fpfh.feature_radius": 2.0}, {"matching.num_superpoints": 300},
                      {"fpfh.implementation": "open3d"}, {"min_points": 50}):
-        other = Registrator(**{**FAST, **override})
+        other = Registrator(**recipe(registrator.test_recipe, **override))
         assert cache_key(fingerprint, other).digest != base.digest, override
     # Stages after describe read the descriptors, they do not change them: the same entry.
     for override in ({"ransac.num_hypotheses": 1000}, {"fine.max_iterations": 5}, {"lgr.patch_size": 0},
                      {"matching.top_k": 64}, {"coarse.estimator": "consistency"}):
-        other = Registrator(**{**FAST, **override})
+        other = Registrator(**recipe(registrator.test_recipe, **override))
         assert cache_key(fingerprint, other).digest == base.digest, override
         a, b = registrator.describe(map_points[:3000]), other.describe(map_points[:3000])
         assert torch.equal(a.features, b.features) and torch.equal(a.extras["dense_points"], b.extras["dense_points"])
@@ -158,7 +188,7 @@ def test_describe_modules_cover_what_describing_runs():
     fpfh = names(FpfhBackend)
     assert "cvsd_model/descriptors/fpfh.py" in fpfh and "cvsd_model/descriptors/cvsd.py" not in fpfh
     assert "cvsd_model/network.py" not in fpfh  # FPFH runs no network: its maps stay cached
-    assert names(object()) == {"cvsd_ros/prior_map.py"}
+    assert names(object()) == {"cvsd_ros/prior_map.py", "cvsd_ros/map_description.py"}
 
 
 def test_an_edit_of_any_describe_file_or_function_changes_the_key(map_points, registrator, monkeypatch):
@@ -209,17 +239,18 @@ def test_damaged_entry_is_ignored_with_a_reason_and_rewritten(tmp_path, map_poin
         meta["key"]["recipe"]["fpfh.voxel_size"] = 0.25
         meta_path.write_text(json.dumps(meta))
     elif damage == "shape_mismatch":
-        meta["submaps"][0]["num_points"] += 1
+        meta["submaps"][0]["num_rows" if "description" in meta else "num_points"] += 1
         meta_path.write_text(json.dumps(meta))
-    assert cache.load(key) is None
+    assert cache.load(key, map_points) is None
     reason = cache.last_reason
     expected = {"truncate_tensors": "corrupt", "flip_tensor_byte": "does not match the hash",
                 "bad_json": "not valid JSON", "no_meta": "no meta.json", "other_version": "format version",
-                "other_key_parts": "key parts differ (recipe)", "shape_mismatch": "points shape"}[damage]
+                "other_key_parts": "key parts differ (recipe)",
+                "shape_mismatch": "layout differs" if prepared.description is not None else "points shape"}[damage]
     assert expected in reason, reason
     assert logged and expected in logged[-1]
     cache.save(key, prepared)                     # rewritten in place
-    loaded = cache.load(key)
+    loaded = cache.load(key, map_points)
     assert loaded is not None, cache.last_reason
     assert_same_map(prepared, loaded)
 
@@ -229,8 +260,8 @@ def test_save_is_atomic_an_interrupted_save_keeps_the_old_entry(tmp_path, map_po
     cache = MapCache(tmp_path)
     key = cache_key(map_fingerprint(map_points, SETTINGS), registrator)
     cache.save(key, prepared)
-    smaller = type(prepared)(prepared.fingerprint, prepared.num_input_points, prepared.num_points,
-                             prepared.submaps[:1], prepared.describe_seconds)
+    # The same map described again (another describe time marks the newer entry).
+    newer = dataclasses.replace(prepared, describe_seconds=prepared.describe_seconds + 100.0)
 
     import safetensors.torch
 
@@ -240,13 +271,13 @@ def test_save_is_atomic_an_interrupted_save_keeps_the_old_entry(tmp_path, map_po
 
     monkeypatch.setattr(safetensors.torch, "save_file", crash)
     with pytest.raises(KeyboardInterrupt):
-        cache.save(key, smaller)
+        cache.save(key, newer)
     monkeypatch.undo()
     assert [p.name for p in tmp_path.iterdir()] == [key.digest]   # no temporary left behind
-    still = cache.load(key)
-    assert still is not None and len(still.submaps) == len(prepared.submaps)
-    cache.save(key, smaller)                                      # a completed save replaces it
-    assert len(cache.load(key).submaps) == 1
+    still = cache.load(key, map_points)
+    assert still is not None and still.describe_seconds == pytest.approx(prepared.describe_seconds)
+    cache.save(key, newer)                                        # a completed save replaces it
+    assert cache.load(key, map_points).describe_seconds == pytest.approx(newer.describe_seconds)
     assert [p.name for p in tmp_path.iterdir()] == [key.digest]
 
 

@@ -67,6 +67,35 @@ def test_live_vlp16_scans_are_accepted_at_the_right_pose_in_a_64_beam_map(town, 
         assert loc.registration_seconds < 6.0
 
 
+def test_a_query_is_answered_before_the_map_descriptors_exist(town, tmp_path):
+    """The place search and the fine stage need no map descriptor: a map installed with its
+    describe still to come answers a live scan at its pose; the workers then describe it and
+    write the map cache, and the next start reads it from there."""
+    from cvsd_ros.map_cache import MapCache
+
+    reloc = node_relocalizer(None)
+    reloc.map_cache = MapCache(tmp_path / "maps")
+    prepared = reloc.load_map(town.map_points, "town 21", background=True)   # workers not started yet
+    assert not prepared.described and all(s.descriptors is None for s in prepared.submaps)
+    assert reloc.stats().map_descriptors == "pending"
+    x0, x1 = town.mapped_x
+    query, = town.live_queries("vlp16", 1, seed=5, x_range=(x0 + 15, x1 - 15))
+    loc = localize(reloc, query.points)
+    rte, rre = pose_errors(loc.transform, query.T_map_sensor)
+    assert loc.accepted and rte < 0.3 and rre < 1.0, (loc.confidence, loc.reasons)
+    reloc.start()
+    try:
+        assert reloc.wait_idle(300)
+    finally:
+        reloc.stop()
+    assert prepared.described and reloc.stats().map_descriptors == "ready"
+    assert prepared.description is not None          # FPFH: described once, tile by tile
+    again = node_relocalizer(None)
+    again.map_cache = MapCache(tmp_path / "maps")
+    restored = again.load_map(town.map_points, "town 21")
+    assert again.last_map_from_cache and restored.described, again.map_cache.last_reason
+
+
 def test_a_scan_from_outside_the_map_is_rejected(town, relocalizer):
     from cvsd_model.sim import make_urban_scene
     from cvsd_model.sim.scenarios import unvisited_poses

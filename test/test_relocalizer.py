@@ -346,17 +346,23 @@ def test_submaps_hint_and_gating(registrator):
     assert relocalizer.policy.snapshot()["consecutive_failures"] == 1
 
 
-def test_map_descriptors_are_cached_per_map():
+def test_map_descriptors_are_cached_per_map(monkeypatch):
+    from cvsd_ros import map_description
+
+    described = []
+    original = map_description.describe_map
+    monkeypatch.setattr(map_description, "describe_map",
+                        lambda *args, **kwargs: described.append(1) or original(*args, **kwargs))
     registrator = CountingRegistrator(**FAST_RECIPE)
     rng = np.random.default_rng(3)
     map_one = rng.uniform(0, 20, (3000, 4)).astype(np.float32)
     relocalizer = Relocalizer(registrator, ONE_SUBMAP)
     first = relocalizer.load_map(map_one)
-    calls = registrator.describe_calls
+    assert first.described and len(described) == 1   # FPFH: the whole map described once
     assert relocalizer.load_map(map_one.copy()) is first  # same points: nothing recomputed
-    assert registrator.describe_calls == calls
+    assert len(described) == 1
     second = relocalizer.load_map(map_one + np.float32(1.0))
-    assert second is not first and registrator.describe_calls == calls + 1
+    assert second is not first and len(described) == 2
     assert relocalizer.map is second and relocalizer.stats().maps_loaded == 2
 
 
@@ -587,18 +593,19 @@ def test_stale_queries_are_dropped_and_counted(town, registrator):
 
 
 def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town):
-    """The map worker is held inside describing map B; a query meanwhile is answered against A."""
+    """The map worker is held inside preparing map B (its fine-stage target, which B needs before
+    it can answer); a query meanwhile is answered against A. B then replaces A and is described."""
     class SlowMapRegistrator(Registrator):
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
             self.hold = threading.Event()
             self.holding = threading.Event()
 
-        def describe(self, points, **kwargs):
+        def fine_map_target(self, points, **kwargs):
             if threading.current_thread().name == "relocalizer-map" and self.hold.is_set():
                 self.holding.set()
                 assert self.hold_release.wait(60)
-            return super().describe(points, **kwargs)
+            return super().fine_map_target(points, **kwargs)
 
     registrator = SlowMapRegistrator(PRODUCT_RECIPE)
     registrator.hold_release = threading.Event()
@@ -626,7 +633,7 @@ def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town)
     finally:
         relocalizer.stop()
     assert len(maps) == 1 and relocalizer.map is maps[0] and relocalizer.map is not map_a
-    assert not relocalizer.stats().map_describing
+    assert not relocalizer.stats().map_describing and relocalizer.map.described
 
 
 def test_the_search_keeps_to_its_time_budget(town):

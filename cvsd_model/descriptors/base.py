@@ -61,6 +61,25 @@ class DescriptorBackend:
         superpoints every dense point is one: `points` / `features` are the dense rows."""
         raise NotImplementedError
 
+    # -- describing a large cloud piece by piece (a prior map: cvsd_ros.map_description) ----
+    #: How far [m] describing one dense point looks at the cloud around it. A backend that sets
+    #: it splits describe() into dense_voxels -> dense_features -> superpoint_index, and the
+    #: dense features of a piece of the cloud that carries this margin equal the whole cloud's;
+    #: None: describe() sees the cloud as a whole (cvsd: attention over the serialized cloud).
+    describe_margin: float | None = None
+
+    def dense_voxels(self, points: torch.Tensor) -> torch.Tensor:
+        """(N, 4) finite points -> (V, 3) float64 CPU: the dense points describe() keeps."""
+        raise NotImplementedError(f"the {self.name} backend describes whole clouds only")
+
+    def dense_features(self, voxels: torch.Tensor) -> torch.Tensor:
+        """(V, 3) float64 dense points (of describe_margin's context) -> (V, D) float32 features."""
+        raise NotImplementedError(f"the {self.name} backend describes whole clouds only")
+
+    def superpoint_index(self, voxels: torch.Tensor) -> torch.Tensor:
+        """(S,) int64 rows of (V, 3) dense points picked as superpoints."""
+        raise NotImplementedError(f"the {self.name} backend describes whole clouds only")
+
     def fine_points(self, points: torch.Tensor) -> torch.Tensor | None:
         """(P, 3) the points of one cloud that the fine stage aligns (describe's
         extras["dense_points"]), made without describing it; None where the backend has no
@@ -75,6 +94,19 @@ class DescriptorBackend:
 
 
 _BACKENDS: dict[str, Callable[..., DescriptorBackend]] = {}
+
+
+def dense_descriptors(voxels: torch.Tensor, features: torch.Tensor, index: torch.Tensor, num_input_points: int,
+                      device: torch.device | str = "cpu") -> Descriptors:
+    """Descriptors of a cloud described densely: the superpoints are rows `index` of the dense
+    points and features, which stay in extras for dense matching and LGR patches."""
+    voxels = voxels.to(torch.float32)
+    return Descriptors(
+        points=voxels[index].to(device),
+        features=features[index].to(device),
+        num_input_points=int(num_input_points),
+        extras={"dense_points": voxels.to(device), "dense_features": features.to(device)},
+    )
 
 
 def register_backend(name: str):

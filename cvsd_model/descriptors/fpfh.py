@@ -11,7 +11,7 @@ import numpy as np
 import open3d as o3d
 import torch
 
-from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, register_backend
+from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, dense_descriptors, register_backend
 from cvsd_model.sampling import farthest_point_sampling, voxel_downsample
 
 
@@ -71,42 +71,51 @@ class FpfhBackend(DescriptorBackend):
             xyz = xyz[torch.linalg.norm(xyz, dim=1) <= self.cfg.max_range]
         return xyz
 
+    @property
+    def describe_margin(self) -> float | None:
+        # A histogram sums its neighbours' SPFH (feature_radius), each of which reads its own
+        # neighbours (feature_radius) and their normals (normal_radius). A range limit is about
+        # the sensor, which a map piece has not: such a recipe describes whole clouds only.
+        if self.cfg.max_range > 0:
+            return None
+        return 2.0 * self.cfg.feature_radius + self.cfg.normal_radius
+
+    def dense_voxels(self, points: torch.Tensor) -> torch.Tensor:
+        """The voxel means (float64, CPU) that describe() keeps as dense points."""
+        xyz = self._in_range(points)
+        if self.cfg.implementation == "open3d":
+            return torch.from_numpy(open3d_voxel_means(xyz.numpy(), self.cfg.voxel_size))
+        return voxel_downsample(xyz, self.cfg.voxel_size)[0]
+
+    def dense_features(self, voxels: torch.Tensor) -> torch.Tensor:
+        """L2-normalised FPFH of every dense point. Points whose neighbourhood was empty get an
+        all-zero histogram: after normalisation they stay zero and match nothing (score 0)."""
+        return torch.nn.functional.normalize(torch.from_numpy(compute_fpfh(voxels.numpy(), self.cfg)), dim=1)
+
+    def superpoint_index(self, voxels: torch.Tensor) -> torch.Tensor:
+        num = min(self.num_superpoints, voxels.shape[0])
+        if self.cfg.implementation == "open3d":
+            return torch.from_numpy(open3d_fps_index(voxels.numpy(), num))
+        return farthest_point_sampling(voxels.to(torch.float32), num)
+
     def fine_points(self, points: torch.Tensor) -> torch.Tensor:
         """The voxel means describe() keeps as dense_points, without normals, FPFH or FPS."""
-        xyz = self._in_range(points)
-        if self.cfg.implementation == "open3d":
-            down = torch.from_numpy(open3d_voxel_means(xyz.numpy(), self.cfg.voxel_size))
-        else:
-            down, _ = voxel_downsample(xyz, self.cfg.voxel_size)
-        return down.to(torch.float32).to(points.device)
+        return self.dense_voxels(points).to(torch.float32).to(points.device)
 
     def describe(self, points: torch.Tensor, *, superpoints: bool = True, dense_features: bool = True) -> Descriptors:
-        xyz = self._in_range(points)
-        num = min(self.num_superpoints, xyz.shape[0])
-        if self.cfg.implementation == "open3d":
-            down = torch.from_numpy(open3d_voxel_means(xyz.numpy(), self.cfg.voxel_size))
-            index = torch.from_numpy(open3d_fps_index(down.numpy(), num)) if superpoints else None
-        else:
-            down, _ = voxel_downsample(xyz, self.cfg.voxel_size)
-            index = farthest_point_sampling(down.to(torch.float32), min(self.num_superpoints, down.shape[0])) \
-                if superpoints else None
-        # Points whose neighbourhood was empty get an all-zero histogram: after normalisation
-        # they stay zero and match nothing (cosine 0 -> score 0).
-        normalize = torch.nn.functional.normalize
-        dense = normalize(torch.from_numpy(compute_fpfh(down.numpy(), self.cfg)), dim=1) \
-            if dense_features or index is None else None
+        down = self.dense_voxels(points)
+        index = self.superpoint_index(down) if superpoints else None
+        dense = self.dense_features(down) if dense_features or index is None else None
         if index is None:  # every voxel point is a superpoint
-            feats, index = dense, torch.arange(down.shape[0])
-        elif dense is not None:
-            feats = dense[index]
-        else:  # the superpoints' histograms only: a registration's source reads no others
-            feats = normalize(torch.from_numpy(compute_fpfh(down.numpy(), self.cfg, index.numpy())), dim=1)
-        extras = {"dense_points": down.to(torch.float32).to(points.device)}
+            return dense_descriptors(down, dense, torch.arange(down.shape[0]), points.shape[0], points.device)
         if dense is not None:
-            extras["dense_features"] = dense.to(points.device)
+            return dense_descriptors(down, dense, index, points.shape[0], points.device)
+        # The superpoints' histograms only: a registration's source reads no others.
+        feats = torch.nn.functional.normalize(torch.from_numpy(compute_fpfh(down.numpy(), self.cfg, index.numpy())),
+                                              dim=1)
         return Descriptors(
             points=down[index].to(torch.float32).to(points.device),
             features=feats.to(points.device),
             num_input_points=int(points.shape[0]),
-            extras=extras,
+            extras={"dense_points": down.to(torch.float32).to(points.device)},
         )

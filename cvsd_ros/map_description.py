@@ -1,0 +1,225 @@
+"""A prior map described once (plain Python, no rclpy).
+
+Submaps overlap (100 m tiles stepped by 40 m hold every part of the map about six times), so
+describing each submap describes the map six times over. Here the map's dense points (the
+backend's voxel means) are made once, their features are computed tile by tile, each tile with
+the backend's `describe_margin` of context around it (so a tile's features equal the whole
+map's), and a submap indexes into the result: its rows and its superpoints.
+
+Tiles are independent: `workers > 1` spreads them over processes (concurrent.futures; each
+worker builds the backend from the recipe). A backend without a describe margin (cvsd: its
+attention sees the cloud as a whole) cannot be described piece by piece; the map is then
+described submap by submap (cvsd_ros.prior_map.build_map).
+"""
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Callable, Iterable, Optional, Sequence
+
+import numpy as np
+import torch
+
+from cvsd_model.config import RegistrationConfig
+from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, dense_descriptors, make_backend
+
+__all__ = ["MapDescription", "can_describe_once", "describe_map", "submap_rows", "DEFAULT_TILE_SIZE"]
+
+# [m] edge of the tiles a map's features are computed in: large against the FPFH margin (5.2 m
+# of context on each side costs ~20 % more points than the tile holds), small enough that one
+# tile's neighbour search stays well inside memory.
+DEFAULT_TILE_SIZE = 100.0
+
+
+@dataclass
+class MapDescription:
+    """The dense points and features of a whole map.
+
+    centre: (3,) float64 map-frame position that `points` are relative to (float32 stays exact
+            to ~0.1 mm within a few km of it, whatever the map's own coordinates).
+    points: (V, 3) float32 dense points (the backend's voxel means), relative to `centre`.
+    codes: (V, D) the features quantized to 8 bits (uint8 = round(255 f) for features in
+           [0, 1] such as normalised FPFH, int8 = round(127 f) otherwise): a quarter of float32
+           on disk and in memory (a 1 km town: ~5 M points x 33 bins), exact to 0.002 per
+           element; `features(rows)` gives them back L2-normalised. A map answers the same from
+           its first start and from the cache, since both read the codes.
+    """
+
+    centre: np.ndarray
+    points: torch.Tensor
+    codes: torch.Tensor
+    num_input_points: int
+    tile_size: float
+    margin: float
+    seconds: float = 0.0
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def xy(self) -> np.ndarray:
+        """(V, 2) float64 map-frame XY of the dense points."""
+        return self.points[:, :2].numpy().astype(np.float64) + self.centre[:2]
+
+    def features(self, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """(R, D) float32 L2-normalised features of `rows` (all rows: None)."""
+        codes = self.codes if rows is None else self.codes.index_select(0, rows)
+        scale = 255.0 if codes.dtype == torch.uint8 else 127.0
+        return torch.nn.functional.normalize(codes.to(torch.float32) / scale, dim=1)
+
+    def descriptors(self, rows: np.ndarray, superpoints: np.ndarray, origin: np.ndarray) -> Descriptors:
+        """The Descriptors of a submap that holds `rows`, in its local frame (map frame shifted
+        by `origin`), with `superpoints` (indices into `rows`) as its superpoints."""
+        index = torch.from_numpy(np.asarray(rows, dtype=np.int64))
+        shift = torch.from_numpy((self.centre - np.asarray(origin, dtype=np.float64)).astype(np.float32))
+        local = self.points.index_select(0, index) + shift
+        return dense_descriptors(local, self.features(index),
+                                 torch.from_numpy(np.asarray(superpoints, dtype=np.int64)), len(rows))
+
+
+    def superpoint_descriptors(self, rows: np.ndarray, superpoints: np.ndarray, origin: np.ndarray) -> Descriptors:
+        """Only the superpoints of that submap (what the descriptor screen reads): no dense copy."""
+        index = torch.from_numpy(np.asarray(rows, dtype=np.int64)[np.asarray(superpoints, dtype=np.int64)])
+        shift = torch.from_numpy((self.centre - np.asarray(origin, dtype=np.float64)).astype(np.float32))
+        return Descriptors(points=self.points.index_select(0, index) + shift,
+                           features=self.features(index), num_input_points=len(rows))
+
+
+def quantize(features: np.ndarray) -> np.ndarray:
+    """8-bit codes of features with |f| <= 1 (see MapDescription.codes)."""
+    if features.size and features.min() >= 0:
+        return np.round(np.clip(features, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return np.round(np.clip(features, -1.0, 1.0) * 127.0).astype(np.int8)
+
+
+def can_describe_once(backend: DescriptorBackend) -> bool:
+    return backend.describe_margin is not None
+
+
+def submap_rows(xy: np.ndarray, bounds: Sequence[tuple[float, float, float, float]]) -> list[np.ndarray]:
+    """For each submap footprint, the rows of the (V, 2) points inside it, with
+    split_into_submaps' rule: half-open [x0, x1) x [y0, y1), closed at the map's far edge (the
+    largest x1 / y1 of all footprints). One sort by x, then each footprint reads its x-slice."""
+    order = np.argsort(xy[:, 0], kind="stable")
+    xs = xy[order, 0]
+    far_x = max(b[2] for b in bounds)
+    far_y = max(b[3] for b in bounds)
+    rows = []
+    for x0, y0, x1, y1 in bounds:
+        first = np.searchsorted(xs, x0, side="left")
+        last = np.searchsorted(xs, x1, side="right" if x1 >= far_x else "left")
+        candidates = order[first:last]
+        y = xy[candidates, 1]
+        inside = (y >= y0) & ((y <= y1) if y1 >= far_y else (y < y1))
+        rows.append(np.sort(candidates[inside]))
+    return rows
+
+
+def _tiles(xy: np.ndarray, tile_size: float) -> Iterable[tuple[float, float]]:
+    """Lower-left corners of the tiles (a grid from the points' minimum) that hold points."""
+    lo = xy.min(axis=0)
+    cells = np.floor((xy - lo) / tile_size).astype(np.int64)
+    for i, j in np.unique(cells, axis=0):
+        yield float(lo[0] + i * tile_size), float(lo[1] + j * tile_size)
+
+
+# One backend per worker process, built once from the recipe (a backend holds no state that a
+# pickle could carry cheaply: FPFH holds none, and cvsd never tiles).
+_WORKER_BACKEND: Optional[DescriptorBackend] = None
+
+
+def _init_worker(config: RegistrationConfig, threads: int) -> None:
+    global _WORKER_BACKEND
+    torch.set_num_threads(max(1, threads))
+    _WORKER_BACKEND = make_backend(config.backend, config)
+
+
+def _tile_features(context: np.ndarray, core: np.ndarray) -> np.ndarray:
+    """Worker: features of the context's points, kept for its core rows."""
+    assert _WORKER_BACKEND is not None
+    return _WORKER_BACKEND.dense_features(torch.from_numpy(context))[torch.from_numpy(core)].numpy()
+
+
+def describe_map(points: np.ndarray, registrator, tile_size: float = DEFAULT_TILE_SIZE, workers: int = 1,
+                 progress: Callable[[int, int], None] | None = None,
+                 cancelled: Callable[[], bool] = lambda: False) -> MapDescription:
+    """The dense points and features of a whole map ((N, 3+) map-frame points), each computed once.
+
+    The dense points are made from the whole map at once (one voxel grid); features tile by tile,
+    each tile's points with `describe_margin` of context. progress(done, total) after each tile;
+    cancelled() is checked between tiles (raises cvsd_ros.prior_map.Cancelled).
+    """
+    import time
+
+    from cvsd_model.registration import prepare_points
+    from cvsd_ros.prior_map import Cancelled
+
+    backend = registrator.backend
+    margin = backend.describe_margin
+    if margin is None:
+        raise ValueError(f"the {backend.name} backend cannot describe a map piece by piece (no describe margin)")
+    if not (tile_size > 2 * margin and math.isfinite(tile_size)):
+        raise ValueError(f"describe tile_size must exceed twice the describe margin ({2 * margin:.1f} m), "
+                         f"got {tile_size}")
+    start = time.perf_counter()
+    pts = prepare_points(points, registrator.config.min_points, torch.device("cpu"))
+    xyz = pts[:, :3].to(torch.float64).numpy()
+    centre = np.zeros(3)
+    centre[:2] = np.round((xyz[:, :2].min(axis=0) + xyz[:, :2].max(axis=0)) / 2)
+    voxels = backend.dense_voxels(torch.from_numpy(np.c_[xyz - centre, pts[:, 3:].numpy()]))
+    local = voxels.numpy()
+    xy = local[:, :2]
+    features = None
+    jobs = []
+    for x0, y0 in _tiles(xy, tile_size):
+        in_core = (xy[:, 0] >= x0) & (xy[:, 0] < x0 + tile_size) & (xy[:, 1] >= y0) & (xy[:, 1] < y0 + tile_size)
+        near = ((xy[:, 0] >= x0 - margin) & (xy[:, 0] < x0 + tile_size + margin)
+                & (xy[:, 1] >= y0 - margin) & (xy[:, 1] < y0 + tile_size + margin))
+        context_rows = np.flatnonzero(near)
+        core_rows = np.flatnonzero(in_core)
+        jobs.append((context_rows, core_rows, np.flatnonzero(in_core[context_rows])))
+    total = len(jobs)
+
+    def store(core_rows: np.ndarray, values: np.ndarray) -> None:
+        nonlocal features
+        codes = quantize(values)
+        if features is None:
+            features = np.zeros((local.shape[0], values.shape[1]), codes.dtype)
+        elif features.dtype != codes.dtype:  # a tile with negative features: every tile signed
+            features = (features.astype(np.float32) * (127.0 / 255.0)).round().astype(np.int8)
+            codes = codes.astype(np.int8) if codes.dtype == np.uint8 else codes
+        features[core_rows] = codes
+
+    if workers <= 1:
+        for done, (context_rows, core_rows, core_in_context) in enumerate(jobs, 1):
+            if cancelled():
+                raise Cancelled("map description abandoned")
+            values = backend.dense_features(torch.from_numpy(local[context_rows]))
+            store(core_rows, values[torch.from_numpy(core_in_context)].numpy())
+            if progress:
+                progress(done, total)
+    else:
+        threads = max(1, torch.get_num_threads() // workers)
+        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
+                                 initargs=(registrator.config, threads)) as pool:
+            futures = [(core_rows, pool.submit(_tile_features, local[context_rows], core_in_context))
+                       for context_rows, core_rows, core_in_context in jobs]
+            for done, (core_rows, future) in enumerate(futures, 1):
+                if cancelled():
+                    for _, pending in futures:
+                        pending.cancel()
+                    raise Cancelled("map description abandoned")
+                store(core_rows, future.result())
+                if progress:
+                    progress(done, total)
+    if features is None:
+        raise ValueError("the map has no points to describe")
+    return MapDescription(
+        centre=centre,
+        points=torch.from_numpy(local.astype(np.float32)),
+        codes=torch.from_numpy(features),
+        num_input_points=int(pts.shape[0]),
+        tile_size=float(tile_size),
+        margin=float(margin),
+        seconds=time.perf_counter() - start,
+    )
