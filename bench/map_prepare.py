@@ -107,9 +107,12 @@ def run(args) -> dict:
         reloc.start()
         try:
             assert reloc.wait_idle(3600), "describing did not finish within an hour"
+            report["described_seconds"] = time.perf_counter() - t0
+            described_at = time.perf_counter()
+            report["after_descriptors"] = summary(answer(reloc, queries, poses))
+            after_seconds = time.perf_counter() - described_at
         finally:
             reloc.stop()
-        report["described_seconds"] = time.perf_counter() - t0
         report["describing_seconds_alone"] = report["described_seconds"] - report["ready_seconds"] - answered
         stats = reloc.stats()
         report["map_descriptors"] = stats.map_descriptors
@@ -117,9 +120,8 @@ def run(args) -> dict:
         entry = next(p for p in cache_dir.iterdir() if p.is_dir() and not p.name.startswith(".tmp-"))
         report["cache_entry_mb"] = sum(f.stat().st_size for f in entry.iterdir()) / 1e6
         report["cache_mb_per_km2"] = report["cache_entry_mb"] / (args.size_m / 1000.0) ** 2
-        print(f"described in {report['described_seconds']:.1f} s; cache entry {report['cache_entry_mb']:.0f} MB",
-              flush=True)
-        report["after_descriptors"] = summary(answer(reloc, queries, poses))
+        print(f"described in {report['described_seconds']:.1f} s; cache entry {report['cache_entry_mb']:.0f} MB; "
+              f"queries after: {after_seconds:.0f} s", flush=True)
         del reloc, prepared
         again = node_relocalizer(cache_dir)
         t0 = time.perf_counter()
