@@ -70,8 +70,9 @@ REFERENCE_CHECK = (0.25, 1.0)  # the fine stage from a usable reference moves it
 # ----------------------------------------------------------------------------- the relocalizer
 
 
-def node_relocalizer(cache_dir: Path | None):
-    """The relocalizer with register_node's defaults (config/register_node.yaml, the product recipe)."""
+def node_relocalizer(cache_dir: Path | None, describe: str = "auto"):
+    """The relocalizer with register_node's defaults (config/register_node.yaml, the product recipe);
+    describe "per_submap" describes maps submap by submap (as before issue 21) to compare."""
     import yaml
 
     from cvsd_model.config import load_config
@@ -84,7 +85,8 @@ def node_relocalizer(cache_dir: Path | None):
     node = yaml.safe_load((REPO / "config" / "register_node.yaml").read_text())["register_node"]["ros__parameters"]
     registrator = Registrator(load_config(REPO / "config" / node["recipe_file"]))
     settings = MapSettings(voxel_size=node["map_voxel_size"], submap_size=node["submap_size"],
-                           submap_overlap=node["submap_overlap"], min_submap_points=node["min_submap_points"])
+                           submap_overlap=node["submap_overlap"], min_submap_points=node["min_submap_points"],
+                           describe=describe)
     cache = MapCache(cache_dir) if cache_dir else None
     floor = CovarianceFloor(node["covariance_floor_position"], math.radians(node["covariance_floor_rotation_deg"]))
     return Relocalizer(registrator, settings, min_confidence=node["min_confidence"], screen_keep=node["screen_keep"],
@@ -125,11 +127,51 @@ def run_query(reloc, points: np.ndarray, T_true: np.ndarray | None, T_base_senso
     return row
 
 
+def describe_comparison_markdown(per_submap: dict, once: dict, paths: list[str]) -> str:
+    """The same split's queries with maps described per submap and once: per set, what was
+    accepted and right, wrong acceptances, how many verdicts changed, and the times."""
+    a_rows, b_rows = per_submap["rows"], once["rows"]
+    if len(a_rows) != len(b_rows) or any((a["set"], a["kind"], a["label"]) != (b["set"], b["kind"], b["label"])
+                                         for a, b in zip(a_rows, b_rows)):
+        raise ValueError("the two runs did not answer the same queries in the same order")
+    lines = [f"The {once['split']} split's queries through register_node's defaults twice, with maps described "
+             f"submap by submap (`{per_submap['record']['command']}` at commit {per_submap['record']['commit']}"
+             f"{' (with uncommitted changes)' if per_submap['record'].get('dirty') else ''}) and described once, "
+             f"tile by tile (`{once['record']['command']}` at commit {once['record']['commit']}"
+             f"{' (with uncommitted changes)' if once['record'].get('dirty') else ''}), "
+             f"{once['record']['date']}; {once['record']['machine']}, CPU flags "
+             f"{', '.join(once['record']['cpu_flags']) or 'none'} of {CPU_FLAGS_CHECKED}. Rows: {', '.join(paths)}. "
+             "A verdict changed when a query was accepted in one run and not in the other, or accepted right in one "
+             "and wrong in the other.",
+             "",
+             "| set | sensor | queries | accepted right: per submap / once | accepted wrong: per submap / once |"
+             " verdicts changed | time median per submap / once [s] |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    groups: dict = {}
+    for a, b in zip(a_rows, b_rows):
+        groups.setdefault((a["set"], a["kind"]), []).append((a, b))
+    for (name, kind), pairs in groups.items():
+        def right(r):
+            return r["accepted"] and r.get("right", False)
+
+        def wrong(r):
+            return r["accepted"] and not r.get("right", False)
+
+        changed = sum((a["accepted"], right(a)) != (b["accepted"], right(b)) for a, b in pairs)
+        lines.append(f"| {name} | {kind} | {len(pairs)} | {sum(right(a) for a, _ in pairs)} / "
+                     f"{sum(right(b) for _, b in pairs)} | {sum(wrong(a) for a, _ in pairs)} / "
+                     f"{sum(wrong(b) for _, b in pairs)} | {changed} | "
+                     f"{np.median([a['seconds'] for a, _ in pairs]):.2f} / {np.median([b['seconds'] for _, b in pairs]):.2f} |")
+    total_changed = sum((a["accepted"], a["accepted"] and a.get("right", False))
+                        != (b["accepted"], b["accepted"] and b.get("right", False)) for a, b in zip(a_rows, b_rows))
+    lines += ["", f"Verdicts changed: {total_changed} of {len(a_rows)} queries."]
+    return "\n".join(lines)
+
+
 # ----------------------------------------------------------------------------- the cases
 
 
 def sim_rows(reloc, split: str, per_kind: int, outside: int, cache_dir: Path, progress) -> list[dict]:
-    from cvsd_model.sim.scenarios import TownScenario
 
     seed, other_seed = SIM[split]
     town = _cached_town(seed, cache_dir)
@@ -432,14 +474,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calibrate", action="store_true", help="fit the confidence weights on this split's poses")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--cache-dir", type=Path, default=Path.home() / ".cache" / "cvsd_ros")
+    parser.add_argument("--describe", choices=("auto", "per_submap"), default="auto",
+                        help="how maps are described: auto (the node's: FPFH maps once, tile by tile) or "
+                             "per_submap (as before issue 21), to compare the two")
     parser.add_argument("--json", type=Path, help="where the rows go (default bench/results/relocalization_SPLIT.json;"
                         " written even with --no-write when given)")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "benchmarks.md")
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--from-json", type=Path)
+    parser.add_argument("--compare", type=Path, nargs=2, metavar=("PER_SUBMAP_JSON", "ONCE_JSON"),
+                        help="compare two runs of one split query by query (per-submap describe, then "
+                             "described once) and write the relocalization-describe section")
     parser.add_argument("--bev-ranks", action="store_true",
                         help="compare the BEV place-search settings (BEV_VARIANTS) on the calibration town")
     args = parser.parse_args(argv)
+    if args.compare:
+        runs = [json.loads(path.read_text()) for path in args.compare]
+        text = describe_comparison_markdown(*runs, [str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p)
+                                                    for p in args.compare])
+        print(text)
+        if not args.no_write:
+            write_markdown_section(args.out, "relocalization-describe",
+                                   "Relocalization: maps described once against per submap (issue 21)", text)
+        return 0
     if args.bev_ranks:
         import torch
 
@@ -458,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(args.threads)
         record = run_record(".venv/bin/python bench/relocalization.py " + " ".join(sys.argv[1:] if argv is None else argv), REPO)
-        reloc = node_relocalizer(args.cache_dir / "maps")
+        reloc = node_relocalizer(args.cache_dir / "maps", args.describe)
         bar = tqdm(desc=f"relocalization ({args.split})", unit="query")
 
         def progress(row):

@@ -44,12 +44,16 @@ class MapSettings:
                  narrower than the overlap always fits wholly inside some tile.
     min_submap_points: tiles with fewer points after downsampling are dropped (too little
                  structure to register against).
+    describe:    "auto": the whole map described once where the backend can describe a cloud
+                 piece by piece (cvsd_ros.map_description; fpfh), else submap by submap;
+                 "per_submap": always submap by submap (the way before issue 21, kept to compare).
     """
 
     voxel_size: float
     submap_size: float
     submap_overlap: float
     min_submap_points: int
+    describe: str = "auto"
 
     def __post_init__(self) -> None:
         if not (self.voxel_size >= 0 and math.isfinite(self.voxel_size)):
@@ -63,6 +67,8 @@ class MapSettings:
             )
         if self.min_submap_points < 1:
             raise ValueError(f"min_submap_points must be >= 1, got {self.min_submap_points}")
+        if self.describe not in ("auto", "per_submap"):
+            raise ValueError(f"map describe must be 'auto' or 'per_submap', got {self.describe!r}")
 
 
 @dataclass
@@ -300,7 +306,8 @@ def describe_submaps(prepared: SubmapMap, reduced: np.ndarray, registrator: Regi
     prepared.min_points = min_points
     described, failures = [], []
     description_given = description is not None
-    if description is not None or can_describe_once(registrator.backend):
+    per_submap = prepared.settings is not None and prepared.settings.describe == "per_submap"
+    if description is not None or (not per_submap and can_describe_once(registrator.backend)):
         if description is None:
             description = describe_map(reduced, registrator, workers=workers, progress=progress,
                                        cancelled=cancelled)

@@ -111,10 +111,15 @@ def test_submaps_hold_what_describing_each_alone_gives_away_from_their_borders(m
 
 
 def test_registration_against_a_submap_is_the_same_either_way(map_points):
+    from dataclasses import replace
+
+    from cvsd_ros.prior_map import map_fingerprint
+
     once = Registrator(**FAST)
-    per_submap = Registrator(**FAST, **{"fpfh.max_range": 500.0})   # same recipe, described submap by submap
-    a, b = build_map(map_points, SETTINGS, once), build_map(map_points, SETTINGS, per_submap)
-    assert a.description is not None and b.description is None
+    per_submap = replace(SETTINGS, describe="per_submap")          # the same recipe, submap by submap
+    a, b = build_map(map_points, SETTINGS, once), build_map(map_points, per_submap, once)
+    assert a.description is not None and b.description is None and b.described
+    assert map_fingerprint(map_points, SETTINGS) != map_fingerprint(map_points, per_submap)  # other cache key
     centre = a.submaps[len(a.submaps) // 2]
     query = centre.points[np.linalg.norm(centre.points[:, :2], axis=1) < 15.0].copy()
     angle = np.deg2rad(30.0)
