@@ -22,6 +22,7 @@ Peak memory is the process's maximum resident set (data included: an upper bound
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib.util
 import json
 import os
@@ -123,6 +124,7 @@ def run(args) -> dict:
         print(f"described in {report['described_seconds']:.1f} s; cache entry {report['cache_entry_mb']:.0f} MB; "
               f"queries after: {after_seconds:.0f} s", flush=True)
         del reloc, prepared
+        gc.collect()   # the first relocalizer's threads and callbacks hold reference cycles
         again = node_relocalizer(cache_dir)
         t0 = time.perf_counter()
         restored = again.load_map(map_points, "town")

@@ -332,7 +332,7 @@ def markdown(report: dict) -> str:
         "",
         "| measure | median ms | max ms |",
         "|---|---:|---:|",
-        f"| registration (describe query + register against the submaps) | {np.median(reg_ms):.0f} | {max(reg_ms):.0f} |",
+        f"| registration (the relocalizer's whole search for the query) | {np.median(reg_ms):.0f} | {max(reg_ms):.0f} |",
         f"| node: query callback -> pose published | {np.median(node_ms):.0f} | {max(node_ms):.0f} |",
         f"| end to end: published here -> pose received here | {np.median(e2e):.0f} | {max(e2e):.0f} |",
         "",

@@ -325,7 +325,7 @@ class MapCache:
         if meta.get("tensors_sha256") != _tensors_digest(tensor_path):
             raise _Miss(f"entry {entry.name}: {TENSORS_FILE} does not match the hash in {META_FILE}")
         if "description" in meta:
-            return _restore_described_once(entry.name, meta, tensors, points)
+            return _with_fine_surface(_restore_described_once(entry.name, meta, tensors, points), meta, tensors)
         submaps = []
         for k, info in enumerate(meta["submaps"]):
             prefix = f"submap.{k}."
@@ -350,11 +350,11 @@ class MapCache:
                 index=int(info["index"]), origin=np.asarray(info["origin"], dtype=np.float64),
                 bounds=tuple(float(b) for b in info["bounds"]), points=points, descriptors=descriptors,
             ))
-        return SubmapMap(
+        return _with_fine_surface(SubmapMap(
             fingerprint=str(meta["map"]["fingerprint"]), num_input_points=int(meta["map"]["num_input_points"]),
             num_points=int(meta["map"]["num_points"]), submaps=submaps,
             describe_seconds=float(meta["map"]["describe_seconds"]),
-        )
+        ), meta, tensors)
 
     # -- writing ----------------------------------------------------------------------------
 
@@ -391,6 +391,10 @@ class MapCache:
                 "num_superpoints": len(desc), "desc_num_input_points": int(desc.num_input_points),
                 "extras": sorted(desc.extras),
             })
+        if prepared.fine_surface is not None:
+            tensors["fine.surface_variation"] = torch.from_numpy(
+                np.ascontiguousarray(prepared.fine_surface[1], np.float32))
+            extra_meta["fine_surface"] = prepared.fine_surface[0]
         temporary = Path(tempfile.mkdtemp(prefix=f".tmp-{digest}-", dir=self.directory))
         try:
             tensor_path = temporary / TENSORS_FILE
@@ -484,6 +488,14 @@ def _restore_described_once(name: str, meta: dict, tensors: dict, points: np.nda
     if prepared.num_points != int(meta["map"]["num_points"]):
         raise _Miss(f"entry {name}: the map's points differ from the stored ones")
     prepared.describe_seconds = float(meta["map"]["describe_seconds"])
+    return prepared
+
+
+def _with_fine_surface(prepared: SubmapMap, meta: dict, tensors: dict) -> SubmapMap:
+    """The fine target's surface variation, where the entry has it (checked against the recipe
+    and the target when the relocalizer attaches it: prior_map.attach_fine_surface)."""
+    if meta.get("fine_surface") and "fine.surface_variation" in tensors:
+        prepared.fine_surface = (meta["fine_surface"], tensors["fine.surface_variation"].numpy())
     return prepared
 
 

@@ -27,9 +27,10 @@ from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, dense_de
 __all__ = ["MapDescription", "can_describe_once", "describe_map", "submap_rows", "DEFAULT_TILE_SIZE"]
 
 # [m] edge of the tiles a map's features are computed in: large against the FPFH margin (5.2 m
-# of context on each side costs ~20 % more points than the tile holds), small enough that one
-# tile's neighbour search stays well inside memory.
-DEFAULT_TILE_SIZE = 100.0
+# of context on each side costs (1 + 2 * 5.2 / 200)^2 - 1 = 11 % more points than the tile holds;
+# 22 % at 100 m), small enough that one tile's neighbour search stays well inside memory (~0.7 M
+# points of a dense town).
+DEFAULT_TILE_SIZE = 200.0
 
 
 @dataclass

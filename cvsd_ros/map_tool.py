@@ -45,7 +45,7 @@ def prepare(map_path: str | Path, cache_dir: str | Path, params_file: str | Path
     from cvsd_model.registration import Registrator
     from cvsd_ros.map_cache import MapCache, cache_key
     from cvsd_ros.node_params import node_recipe_and_map_settings
-    from cvsd_ros.prior_map import build_map, map_fingerprint
+    from cvsd_ros.prior_map import attach_fine_surface, build_map, map_fingerprint
 
     start = time.perf_counter()
     recipe, settings = node_recipe_and_map_settings(Path(params_file) if params_file else None)
@@ -58,6 +58,14 @@ def prepare(map_path: str | Path, cache_dir: str | Path, params_file: str | Path
     cached_before = prepared is not None
     if prepared is None:
         prepared = build_map(points, settings, registrator, fingerprint, workers=workers, progress=progress)
+        config = registrator.config
+        if config.fine.enabled and config.verify.enabled:
+            # The node's fine-stage target of the whole map, for its surface variation (kept in
+            # the entry: the node would otherwise spend a neighbour search over the map on it).
+            import numpy as np
+
+            finite = points[np.isfinite(points[:, :3]).all(axis=1)]
+            attach_fine_surface(prepared, registrator.fine_map_target(finite), config.fine)
         cache.save(key, prepared)
     entry = cache.path(key)
     return PrepareReport(

@@ -30,7 +30,7 @@ from cvsd_ros.tracking import SearchRegion
 MATERIALIZED_SUBMAPS = 8
 
 __all__ = ["MapSettings", "Submap", "SubmapMap", "voxel_downsample", "split_into_submaps", "map_fingerprint",
-           "Cancelled", "build_map", "describe_submaps"]
+           "Cancelled", "build_map", "describe_submaps", "attach_fine_surface", "fine_surface_key"]
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,10 @@ class SubmapMap:
     settings: Optional[MapSettings] = None    # how it was laid out (a map cache entry re-lays it out)
     min_points: int = 1         # the recipe's min_points when it was described
     reduced: Optional[np.ndarray] = field(default=None, repr=False)  # the downsampled map, until described
+    # The fine-stage target's surface variation (float32, one per target point) with what made
+    # it (the fine recipe and the point count): pose verification reads it, computing it is a
+    # neighbour search over the whole map, so the map cache keeps it.
+    fine_surface: Optional[tuple[dict, np.ndarray]] = field(default=None, repr=False)
 
     @property
     def described(self) -> bool:
@@ -153,6 +157,30 @@ class SubmapMap:
         if near:
             return near
         return [min(self.submaps, key=lambda s: s.distance_xy(x, y))]
+
+
+def fine_surface_key(fine_config: Any, target_size: int) -> dict:
+    """What a stored surface variation must match: the fine recipe and the target's size."""
+    from cvsd_model.config import flatten
+
+    import json
+
+    # As JSON gives it back from a cache entry's metadata (lists, not tuples).
+    return json.loads(json.dumps({**flatten(fine_config), "target_points": int(target_size)}))
+
+
+def attach_fine_surface(prepared: SubmapMap, target: Any, fine_config: Any) -> None:
+    """Give the fine-stage target of `prepared` its surface variation: the stored one when it
+    was made for this recipe and target, else computed (and kept on `prepared` for the cache).
+    float32 either way, so a map answers the same from its first start and from the cache."""
+    key = fine_surface_key(fine_config, target.size)
+    stored = prepared.fine_surface
+    if stored is not None and stored[0] == key and len(stored[1]) == target.size:
+        target._surface_variation = np.asarray(stored[1], dtype=np.float32).astype(np.float64)
+        return
+    values = np.asarray(target.surface_variation, dtype=np.float32)
+    target._surface_variation = values.astype(np.float64)
+    prepared.fine_surface = (key, values)
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:

@@ -45,7 +45,8 @@ import numpy as np
 import torch
 
 from cvsd_model.registration import Registrator, RegistrationResult
-from cvsd_ros.prior_map import (Cancelled, MapSettings, Submap, SubmapMap, build_map, describe_submaps, map_fingerprint,
+from cvsd_ros.prior_map import (Cancelled, MapSettings, Submap, SubmapMap, attach_fine_surface, build_map,
+                                describe_submaps, map_fingerprint,
                                 split_into_submaps, voxel_downsample)
 from cvsd_model.verify import distinct, distinct_matrix, exclusive_confidence, information_covariance
 from cvsd_ros.pose_covariance import MAX_VARIANCE, CovarianceFloor, covariance_at_base, pose_covariance
@@ -447,7 +448,9 @@ class Relocalizer:
             # submap: a scan near a tile's edge is judged by all the map around it).
             target = self.registrator.fine_map_target(finite)
             if self.registrator.config.verify.enabled:
-                target.surface_variation  # noqa: B018 - computed here, in the map worker, not in a query
+                # Computed here, in the map worker, not in a query; kept with the map (and its
+                # cache entry): a neighbour search over every map point, ~20 s for 5 M points.
+                attach_fine_surface(prepared, target, self.registrator.config.fine)
         lo = np.min([s.bounds[:2] for s in prepared.submaps], axis=0)
         hi = np.max([s.bounds[2:] for s in prepared.submaps], axis=0)
         with self._lock:

@@ -57,7 +57,7 @@ def test_params_file_settings_are_the_nodes(params_file):
     assert recipe["coarse.estimator"] == "consistency" and recipe["backend"] == "fpfh"
 
 
-def test_prepare_writes_the_entry_the_relocalizer_reads(tmp_path, map_points, params_file):
+def test_prepare_writes_the_entry_the_relocalizer_reads(tmp_path, map_points, params_file, monkeypatch):
     map_file = write_points(tmp_path / "map.pcd", map_points)
     seen = []
     report = map_tool.prepare(map_file, tmp_path / "cache", params_file, progress=lambda d, t: seen.append((d, t)))
@@ -66,8 +66,18 @@ def test_prepare_writes_the_entry_the_relocalizer_reads(tmp_path, map_points, pa
     recipe, settings = node_recipe_and_map_settings(params_file)
     registrator = Registrator(load_config(**recipe))
     relocalizer = Relocalizer(registrator, settings, map_cache=MapCache(tmp_path / "cache"))
+    # The entry carries the fine target's surface variation: the node does not compute it again.
+    from cvsd_model.fine import FineTarget
+
+    def not_again(self):
+        raise AssertionError("surface variation computed again")
+
+    monkeypatch.setattr(FineTarget, "surface_variation", property(not_again))
     prepared = relocalizer.load_map(read_map(map_file))
+    monkeypatch.undo()
     assert relocalizer.last_map_from_cache, relocalizer.map_cache.last_reason
+    fresh = registrator.fine_map_target(read_map(map_file)).surface_variation
+    np.testing.assert_allclose(relocalizer._target._surface_variation, fresh, rtol=1e-6, atol=1e-7)
     assert len(prepared.submaps) == report.submaps and len(prepared.description) == report.description_rows
     again = map_tool.prepare(map_file, tmp_path / "cache", params_file)
     assert again.cached_before and again.entry == report.entry

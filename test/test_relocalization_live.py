@@ -90,10 +90,19 @@ def test_a_query_is_answered_before_the_map_descriptors_exist(town, tmp_path):
         reloc.stop()
     assert prepared.described and reloc.stats().map_descriptors == "ready"
     assert prepared.description is not None          # FPFH: described once, tile by tile
+    assert prepared.fine_surface is not None     # the fine target's surface variation goes with it
     again = node_relocalizer(None)
     again.map_cache = MapCache(tmp_path / "maps")
-    restored = again.load_map(town.map_points, "town 21")
+    from cvsd_model.fine import FineTarget
+
+    original = FineTarget.surface_variation
+    FineTarget.surface_variation = property(lambda self: (_ for _ in ()).throw(AssertionError("computed again")))
+    try:
+        restored = again.load_map(town.map_points, "town 21")
+    finally:
+        FineTarget.surface_variation = original
     assert again.last_map_from_cache and restored.described, again.map_cache.last_reason
+    np.testing.assert_array_equal(again._target._surface_variation, reloc._target._surface_variation)
 
 
 def test_a_scan_from_outside_the_map_is_rejected(town, relocalizer):
