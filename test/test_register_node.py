@@ -254,6 +254,38 @@ def test_in_process_query_gives_the_known_pose(context, town, tmp_path):
         node.destroy_node()
 
 
+def test_a_directory_of_pcd_tiles_is_one_map_and_answers_as_the_file_does(context, town, tmp_path):
+    """map_path naming a tile directory (Autoware's pointcloud_map_metadata.yaml beside the
+    tiles): the node loads every tile as one map; the map answers a live scan at its pose, and
+    the diagnostics say its descriptors are ready once the map worker described it."""
+    import yaml
+
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    cells = np.floor(town[:, :2] / 15.0).astype(int)
+    listed = {}
+    for cell in np.unique(cells, axis=0):
+        name = f"{cell[0]}_{cell[1]}.pcd"
+        write_points(tiles / name, town[(cells == cell).all(axis=1)])
+        listed[name] = [float(cell[0] * 15.0), float(cell[1] * 15.0)]
+    assert len(listed) >= 4
+    (tiles / "pointcloud_map_metadata.yaml").write_text(yaml.safe_dump({"x_resolution": 15.0,
+                                                                         "y_resolution": 15.0, **listed}))
+    node = build_node(context, FAST_PARAMS + [Parameter("map_path", value=str(tiles))])
+    recorder = Recorder(node)
+    try:
+        assert node.relocalizer.wait_idle(60) and node.relocalizer.map is not None
+        assert node.relocalizer.map.num_input_points == len(town)
+        assert diagnostic_values(node.diagnostic_status())["map_descriptors"] == "ready"
+        T_true = live_poses(1, seed=41)[0]
+        node.on_query(array_to_cloud(live_query(T_true), "velodyne", 1_700_000_000_000_000_000))
+        assert node.relocalizer.wait_idle(60) and len(recorder.poses) == 1
+        rte, rre = pose_errors(pose_to_matrix(recorder.poses[0].pose), T_true)
+        assert rte < 0.3 and rre < 1.0, (rte, rre)
+    finally:
+        node.destroy_node()
+
+
 def test_low_confidence_publishes_no_pose_and_warns(context, town):
     node = build_node(context, FAST_PARAMS)
     recorder = Recorder(node)
