@@ -149,7 +149,7 @@ def markdown(runs: dict) -> str:
              " poses the mapping drive never visited, any heading, no prior; right = within 1 m / 2 deg.",
              "",
              "| town | map points | submaps | ready to answer [s] | fully described [s] | from the cache [s] |"
-             " cache entry [MB] (per km^2) | peak RSS [MB] | before descriptors: accepted right / wrong of queries,"
+             " cache entry [MB] (per km^2) | peak RSS [MiB] | before descriptors: accepted right / wrong of queries,"
              " median / max [s] | after: same |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     for r in runs.values():
@@ -175,7 +175,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="where the simulated town's arrays are kept between runs")
     parser.add_argument("--json", type=Path, default=REPO / "bench" / "results" / "map_prepare.json")
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--render", action="store_true", help="only write the section again from --json")
     args = parser.parse_args(argv)
+    if args.render:
+        write_markdown_section(REPO / "docs" / "benchmarks.md", SECTION, "Prior maps at campus scale (issue 21)",
+                               markdown(json.loads(args.json.read_text())))
+        return 0
     report = run(args)
     print(json.dumps({k: v for k, v in report.items() if k != "record"}, indent=1))
     if args.no_write:
