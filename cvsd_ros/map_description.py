@@ -105,14 +105,23 @@ def submap_rows(xy: np.ndarray, bounds: Sequence[tuple[float, float, float, floa
     xs = xy[order, 0]
     far_x = max(b[2] for b in bounds)
     far_y = max(b[3] for b in bounds)
-    rows = []
-    for x0, y0, x1, y1 in bounds:
+    rows: list = [None] * len(bounds)
+    # Footprints of one column share their x-slice: sort it by y once, then each footprint is a
+    # y-range of it (a grid of 625 footprints over 4 M points: ~1 s instead of ~5 s).
+    columns: dict = {}
+    for k, (x0, y0, x1, y1) in enumerate(bounds):
+        columns.setdefault((x0, x1), []).append(k)
+    for (x0, x1), members in columns.items():
         first = np.searchsorted(xs, x0, side="left")
         last = np.searchsorted(xs, x1, side="right" if x1 >= far_x else "left")
-        candidates = order[first:last]
-        y = xy[candidates, 1]
-        inside = (y >= y0) & ((y <= y1) if y1 >= far_y else (y < y1))
-        rows.append(np.sort(candidates[inside]))
+        column = order[first:last]
+        by_y = column[np.argsort(xy[column, 1], kind="stable")]
+        ys = xy[by_y, 1]
+        for k in members:
+            _, y0, _, y1 = bounds[k]
+            begin = np.searchsorted(ys, y0, side="left")
+            end = np.searchsorted(ys, y1, side="right" if y1 >= far_y else "left")
+            rows[k] = np.sort(by_y[begin:end])
     return rows
 
 
