@@ -19,7 +19,7 @@ def compute_fpfh(xyz: np.ndarray, cfg, indices: np.ndarray | None = None) -> np.
     """(N, 3) float64 -> (N, 33) float32 FPFH histograms (Open3D, hybrid radius/KNN search); with
     `indices`, only those rows' (K, 33), in the order given: the same values as computing every
     row and selecting (each histogram still sums its neighbours' SPFH), at the cost of fewer."""
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz, dtype=np.float64)))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=cfg.normal_max_nn))
     search = o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.feature_radius, max_nn=cfg.feature_max_nn)
     if indices is None:
@@ -32,7 +32,9 @@ def compute_fpfh(xyz: np.ndarray, cfg, indices: np.ndarray | None = None) -> np.
 
 def open3d_voxel_means(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
     """(N, 3) float64 -> (V, 3) float64 Open3D voxel-grid means."""
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz)))
+    # float64 first: Open3D copies a float64 array in one go, a float32 one element by element
+    # (3.6 s against 0.2 s for 5 M points; the same values either way).
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz, dtype=np.float64)))
     return np.asarray(pcd.voxel_down_sample(voxel_size).points)
 
 
@@ -44,7 +46,7 @@ def open3d_fps_index(down: np.ndarray, num_samples: int) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     num = min(int(num_samples), down.shape[0])
-    picked = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(down))
+    picked = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(down, dtype=np.float64)))
                         .farthest_point_down_sample(num).points)
     _, index = cKDTree(down).query(picked)
     return np.asarray(index, dtype=np.int64)
