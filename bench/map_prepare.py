@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import importlib.util
 import json
 import os
 import resource
@@ -42,13 +41,6 @@ sys.path.insert(0, str(REPO / "bench"))
 from cvsd_model.eval.report import CPU_FLAGS_CHECKED, run_record, write_markdown_section  # noqa: E402
 
 SECTION = "map-prepare"
-
-
-def _node_bench():
-    spec = importlib.util.spec_from_file_location("bench_node", REPO / "bench" / "node.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def peak_rss_mb() -> float:
@@ -80,7 +72,7 @@ def run(args) -> dict:
 
 
     torch.set_num_threads(args.threads)
-    node = _node_bench()
+    import node   # bench/node.py: the --large-map town and its live queries
     data_args = argparse.Namespace(size_m=args.size_m, town_seed=args.town_seed, queries=args.queries,
                                    query_kind="scan", query_sensors="vlp16,hdl32e,os1_128,solid_state",
                                    tracks=1, track_steps=1, cache_dir=args.cache_dir)

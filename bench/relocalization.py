@@ -73,20 +73,22 @@ REFERENCE_CHECK = (0.25, 1.0)  # the fine stage from a usable reference moves it
 def node_relocalizer(cache_dir: Path | None, describe: str = "auto"):
     """The relocalizer with register_node's defaults (config/register_node.yaml, the product recipe);
     describe "per_submap" describes maps submap by submap (as before issue 21) to compare."""
+    from dataclasses import replace
+
     import yaml
 
     from cvsd_model.config import load_config
     from cvsd_model.registration import Registrator
     from cvsd_ros.bev_search import BevSettings
     from cvsd_ros.map_cache import MapCache
-    from cvsd_ros.relocalizer import CovarianceFloor, MapSettings, Relocalizer
+    from cvsd_ros.node_params import node_recipe_and_map_settings
+    from cvsd_ros.relocalizer import CovarianceFloor, Relocalizer
     from cvsd_ros.tracking import SearchSettings
 
     node = yaml.safe_load((REPO / "config" / "register_node.yaml").read_text())["register_node"]["ros__parameters"]
-    registrator = Registrator(load_config(REPO / "config" / node["recipe_file"]))
-    settings = MapSettings(voxel_size=node["map_voxel_size"], submap_size=node["submap_size"],
-                           submap_overlap=node["submap_overlap"], min_submap_points=node["min_submap_points"],
-                           describe=describe)
+    recipe, settings = node_recipe_and_map_settings()   # the node's recipe and map layout, as it reads them
+    registrator = Registrator(load_config(**recipe))
+    settings = replace(settings, describe=describe)
     cache = MapCache(cache_dir) if cache_dir else None
     floor = CovarianceFloor(node["covariance_floor_position"], math.radians(node["covariance_floor_rotation_deg"]))
     return Relocalizer(registrator, settings, min_confidence=node["min_confidence"], screen_keep=node["screen_keep"],

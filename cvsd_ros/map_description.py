@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Callable, Iterable, Optional, Sequence
+from typing import Callable, Iterable, Optional
 
 import numpy as np
 import torch
@@ -24,7 +24,7 @@ import torch
 from cvsd_model.config import RegistrationConfig
 from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, dense_descriptors, make_backend
 
-__all__ = ["MapDescription", "can_describe_once", "describe_map", "submap_rows", "DEFAULT_TILE_SIZE"]
+__all__ = ["MapDescription", "can_describe_once", "describe_map", "DEFAULT_TILE_SIZE"]
 
 # [m] edge of the tiles a map's features are computed in: large against the FPFH margin (5.2 m
 # of context on each side costs (1 + 2 * 5.2 / 200)^2 - 1 = 11 % more points than the tile holds;
@@ -77,7 +77,6 @@ class MapDescription:
         return dense_descriptors(local, self.features(index),
                                  torch.from_numpy(np.asarray(superpoints, dtype=np.int64)), len(rows))
 
-
     def superpoint_descriptors(self, rows: np.ndarray, superpoints: np.ndarray, origin: np.ndarray) -> Descriptors:
         """Only the superpoints of that submap (what the descriptor screen reads): no dense copy."""
         index = torch.from_numpy(np.asarray(rows, dtype=np.int64)[np.asarray(superpoints, dtype=np.int64)])
@@ -95,34 +94,6 @@ def quantize(features: np.ndarray) -> np.ndarray:
 
 def can_describe_once(backend: DescriptorBackend) -> bool:
     return backend.describe_margin is not None
-
-
-def submap_rows(xy: np.ndarray, bounds: Sequence[tuple[float, float, float, float]]) -> list[np.ndarray]:
-    """For each submap footprint, the rows of the (V, 2) points inside it, with
-    split_into_submaps' rule: half-open [x0, x1) x [y0, y1), closed at the map's far edge (the
-    largest x1 / y1 of all footprints). One sort by x, then each footprint reads its x-slice."""
-    order = np.argsort(xy[:, 0], kind="stable")
-    xs = xy[order, 0]
-    far_x = max(b[2] for b in bounds)
-    far_y = max(b[3] for b in bounds)
-    rows: list = [None] * len(bounds)
-    # Footprints of one column share their x-slice: sort it by y once, then each footprint is a
-    # y-range of it (a grid of 625 footprints over 4 M points: ~1 s instead of ~5 s).
-    columns: dict = {}
-    for k, (x0, y0, x1, y1) in enumerate(bounds):
-        columns.setdefault((x0, x1), []).append(k)
-    for (x0, x1), members in columns.items():
-        first = np.searchsorted(xs, x0, side="left")
-        last = np.searchsorted(xs, x1, side="right" if x1 >= far_x else "left")
-        column = order[first:last]
-        by_y = column[np.argsort(xy[column, 1], kind="stable")]
-        ys = xy[by_y, 1]
-        for k in members:
-            _, y0, _, y1 = bounds[k]
-            begin = np.searchsorted(ys, y0, side="left")
-            end = np.searchsorted(ys, y1, side="right" if y1 >= far_y else "left")
-            rows[k] = np.sort(by_y[begin:end])
-    return rows
 
 
 def _tiles(xy: np.ndarray, tile_size: float) -> Iterable[tuple[float, float]]:

@@ -30,7 +30,7 @@ from cvsd_ros.tracking import SearchRegion
 MATERIALIZED_SUBMAPS = 8
 
 __all__ = ["MapSettings", "Submap", "SubmapMap", "voxel_downsample", "split_into_submaps", "map_fingerprint",
-           "Cancelled", "build_map", "describe_submaps", "attach_fine_surface", "fine_surface_key"]
+           "Cancelled", "build_map", "describe_submaps", "submap_rows", "attach_fine_surface", "fine_surface_key"]
 
 
 @dataclass(frozen=True)
@@ -111,11 +111,14 @@ class SubmapMap:
     # neighbour search over the whole map, so the map cache keeps it.
     fine_surface: Optional[tuple[dict, np.ndarray]] = field(default=None, repr=False)
 
+    _materialized: "OrderedDict[int, Any]" = field(default_factory=OrderedDict, init=False, repr=False,
+                                                   compare=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False, compare=False)
+
     @property
     def described(self) -> bool:
         """Whether every submap has its descriptors (a map answers before: see the relocalizer)."""
         return bool(self.submaps) and all(s.descriptors is not None for s in self.submaps)
-    _materialized: "OrderedDict[int, Any]" = field(default_factory=OrderedDict, repr=False)
 
     def descriptors_of(self, submap: Submap) -> Any:
         """A submap's full Descriptors (superpoints and dense points / features). A map
@@ -134,13 +137,6 @@ class SubmapMap:
             while len(self._materialized) > MATERIALIZED_SUBMAPS:
                 self._materialized.popitem(last=False)
         return described
-
-    @property
-    def _lock(self) -> threading.Lock:
-        lock = self.__dict__.get("_materialize_lock")
-        if lock is None:
-            lock = self.__dict__.setdefault("_materialize_lock", threading.Lock())
-        return lock
 
     def nearest(self, x: float, y: float) -> Submap:
         """The submap whose centre is nearest (x, y): the one that holds a scan taken there."""
@@ -161,9 +157,9 @@ class SubmapMap:
 
 def fine_surface_key(fine_config: Any, target_size: int) -> dict:
     """What a stored surface variation must match: the fine recipe and the target's size."""
-    from cvsd_model.config import flatten
-
     import json
+
+    from cvsd_model.config import flatten
 
     # As JSON gives it back from a cache entry's metadata (lists, not tuples).
     return json.loads(json.dumps({**flatten(fine_config), "target_points": int(target_size)}))
@@ -222,36 +218,44 @@ def split_into_submaps(points: np.ndarray, settings: MapSettings) -> list[Submap
             return []
         return [_make_submap(0, points, centre, (lo[0], lo[1], hi[0], hi[1]))]
     stride = size - settings.submap_overlap
+    bounds = [(x0, y0, x0 + size, y0 + size) for x0 in _tile_starts(lo[0], hi[0], size, stride)
+              for y0 in _tile_starts(lo[1], hi[1], size, stride)]
     submaps = []
-    xy = points[:, :2].astype(np.float64)
-    x_starts = _tile_starts(lo[0], hi[0], size, stride)
-    y_starts = _tile_starts(lo[1], hi[1], size, stride)
-    # One sort by x, and by y within each column of tiles: each tile reads its slice instead of
-    # testing every point (686 tiles x 5 M points took a minute on a 1 km map).
-    by_x = np.argsort(xy[:, 0], kind="stable")
-    xs = xy[by_x, 0]
+    for (x0, y0, x1, y1), rows in zip(bounds, submap_rows(points[:, :2].astype(np.float64), bounds, far=hi)):
+        if rows.size >= settings.min_submap_points:
+            centre = np.array([x0 + size / 2, y0 + size / 2, 0.0])
+            submaps.append(_make_submap(len(submaps), points[rows], centre, (x0, y0, x1, y1)))
+    return submaps
 
-    def span(sorted_values: np.ndarray, start: float, last: bool, far_edge: float) -> tuple[int, int]:
-        # Half-open tiles; the last tile on an axis is closed at the map's far edge instead.
-        first = int(np.searchsorted(sorted_values, start, side="left"))
-        end = int(np.searchsorted(sorted_values, far_edge if last else start + size, side="right" if last else "left"))
-        return first, end
 
-    for i, x0 in enumerate(x_starts):
-        a, b = span(xs, x0, i == len(x_starts) - 1, hi[0])
-        if b <= a:
-            continue
-        column = by_x[a:b]
+def submap_rows(xy: np.ndarray, bounds: list[tuple[float, float, float, float]],
+                far: Optional[np.ndarray] = None) -> list[np.ndarray]:
+    """For each footprint (x0, y0, x1, y1), the rows of the (V, 2) points inside it, in their own
+    order: half-open [x0, x1) x [y0, y1), except that footprints reaching the largest x1 / y1 are
+    closed at the map's far edge `far` (default: that largest x1 / y1).
+
+    One sort by x; footprints of one column share their x-slice, sorted by y once, and each is a
+    y-range of it (625 footprints over 5 M points: ~4 s, against ~16 s for a mask per footprint)."""
+    order = np.argsort(xy[:, 0], kind="stable")
+    xs = xy[order, 0]
+    last_x, last_y = max(b[2] for b in bounds), max(b[3] for b in bounds)
+    far_x, far_y = (last_x, last_y) if far is None else (float(far[0]), float(far[1]))
+    rows: list = [None] * len(bounds)
+    columns: dict = {}
+    for k, (x0, _, x1, _) in enumerate(bounds):
+        columns.setdefault((x0, x1), []).append(k)
+    for (x0, x1), members in columns.items():
+        first = np.searchsorted(xs, x0, side="left")
+        last = np.searchsorted(xs, far_x, side="right") if x1 >= last_x else np.searchsorted(xs, x1, side="left")
+        column = order[first:last]
         by_y = column[np.argsort(xy[column, 1], kind="stable")]
         ys = xy[by_y, 1]
-        for j, y0 in enumerate(y_starts):
-            c, d = span(ys, y0, j == len(y_starts) - 1, hi[1])
-            if d - c < settings.min_submap_points:
-                continue
-            rows = np.sort(by_y[c:d])     # the map's own order, as a mask would keep it
-            centre = np.array([x0 + size / 2, y0 + size / 2, 0.0])
-            submaps.append(_make_submap(len(submaps), points[rows], centre, (x0, y0, x0 + size, y0 + size)))
-    return submaps
+        for k in members:
+            _, y0, _, y1 = bounds[k]
+            begin = np.searchsorted(ys, y0, side="left")
+            end = np.searchsorted(ys, far_y, side="right") if y1 >= last_y else np.searchsorted(ys, y1, side="left")
+            rows[k] = np.sort(by_y[begin:end])
+    return rows
 
 
 def _make_submap(index: int, points: np.ndarray, origin: np.ndarray, bounds) -> Submap:
@@ -328,7 +332,7 @@ def describe_submaps(prepared: SubmapMap, reduced: np.ndarray, registrator: Regi
     reduced: the map after its voxel downsampling (the points the submaps were split from).
     description / superpoints: made before (the map cache's), reused instead of describing; then
     `registrator` may be None (with the recipe's `min_points`) as long as they fit the layout."""
-    from cvsd_ros.map_description import can_describe_once, describe_map, submap_rows
+    from cvsd_ros.map_description import can_describe_once, describe_map
 
     min_points = registrator.config.min_points if registrator is not None else int(min_points or 1)
     prepared.min_points = min_points
@@ -339,7 +343,8 @@ def describe_submaps(prepared: SubmapMap, reduced: np.ndarray, registrator: Regi
         if description is None:
             description = describe_map(reduced, registrator, workers=workers, progress=progress,
                                        cancelled=cancelled)
-        all_rows = submap_rows(description.xy(), [s.bounds for s in prepared.submaps])
+        all_rows = submap_rows(description.xy(), [s.bounds for s in prepared.submaps],
+                               far=reduced[:, :2].astype(np.float64).max(axis=0))
         usable = [(s, r) for s, r in zip(prepared.submaps, all_rows) if s.points.shape[0] >= min_points and r.size]
         failures += [f"submap {s.index}: {s.points.shape[0]} points, the recipe needs at least {min_points}"
                      for s, r in zip(prepared.submaps, all_rows) if s.points.shape[0] < min_points or not r.size]

@@ -9,8 +9,8 @@ import torch
 
 from cvsd_model.registration import Registrator
 from cvsd_model.sim import SpinningLidar, make_map, make_urban_scene
-from cvsd_ros.map_description import describe_map, submap_rows
-from cvsd_ros.prior_map import MapSettings, build_map, voxel_downsample
+from cvsd_ros.map_description import describe_map
+from cvsd_ros.prior_map import MapSettings, build_map, submap_rows, voxel_downsample
 
 FAST = {"matching.num_superpoints": 256, "matching.top_k": 128, "fpfh.voxel_size": 0.5,
         "fpfh.normal_radius": 1.0, "fpfh.feature_radius": 1.5, "ransac.num_hypotheses": 500,

@@ -111,6 +111,11 @@ def test_an_interrupted_prepare_leaves_no_entry(tmp_path, map_points, params_fil
     cache = MapCache(tmp_path / "cache")
     assert cache.load(key, read_map(map_file)) is None and "no entry" in cache.last_reason
     assert map_tool.main(["inspect", str(tmp_path / "cache")]) in (0, 2)
+    # Nothing under the cache directory that looks like an entry (only a save's .tmp-* may be left).
+    left = list((tmp_path / "cache").iterdir()) if (tmp_path / "cache").is_dir() else []
+    assert all(p.name.startswith(".tmp-") for p in left), left
+    if (tmp_path / "cache").is_dir():
+        assert map_tool.inspect(tmp_path / "cache") == []
 
 
 @pytest.mark.parametrize("metadata", [False, True])

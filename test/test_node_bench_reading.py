@@ -2,17 +2,15 @@
 backlog (one sample's lag includes the diagnostics message's own transit), a lost query or a lag
 that grows from the first half of the run to the second is."""
 
-import importlib.util
+import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import node as node_bench  # noqa: E402  (bench/node.py)
 
 
 def _node_bench():
-    spec = importlib.util.spec_from_file_location("bench_node", REPO / "bench" / "node.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return node_bench
 
 
 def _stream(**changes):

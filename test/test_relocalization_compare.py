@@ -1,19 +1,17 @@
 """bench/relocalization.py --compare: two runs of one split, query by query (issue 21's check that
 describing a map once answers as describing it per submap did)."""
 
-import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import relocalization  # noqa: E402  (bench/relocalization.py)
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_relocalization", REPO / "bench" / "relocalization.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return relocalization
 
 
 def _run(verdicts, commit):
