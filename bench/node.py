@@ -585,7 +585,7 @@ def large_map_run(args) -> dict:
     entry = cache.path(key)
     report["cache_entry_mb"] = sum(f.stat().st_size for f in entry.iterdir()) / 1e6 if entry.is_dir() else None
     t0 = time.perf_counter()
-    again = cache.load(key, map_points)
+    again = cache.load(key)
     report["cache_load_seconds"] = time.perf_counter() - t0 if again is not None else None
     del again
     if args.prepare_only:

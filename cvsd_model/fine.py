@@ -70,8 +70,10 @@ class FineTarget:
         self.points = pts  # (M, 3): the rows the KD-tree's indices refer to
         self.cloud = small_gicp.PointCloud(pts)
         self.tree = small_gicp.KdTree(self.cloud, num_threads=cfg.num_threads)
-        small_gicp.estimate_normals_covariances(self.cloud, self.tree, num_neighbors=cfg.num_neighbors,
-                                                num_threads=cfg.num_threads)
+        # Only GICP reads the target's covariances; point-to-plane ICP and verification read the
+        # normals. A 4 x 4 float64 covariance per point is 550 MB for a 1 km town's 4.3 M points.
+        estimate = small_gicp.estimate_normals_covariances if cfg.method == "GICP" else small_gicp.estimate_normals
+        estimate(self.cloud, self.tree, num_neighbors=cfg.num_neighbors, num_threads=cfg.num_threads)
         self.normals = np.ascontiguousarray(np.asarray(self.cloud.normals())[:, :3])  # (M, 3) unit
         self.size = int(pts.shape[0])
         self._surface_variation: np.ndarray | None = None

@@ -21,10 +21,11 @@ A prepared map (`prior_map.SubmapMap`: its submaps with their local points and c
 An entry is one directory ``<key>/`` holding ``tensors.safetensors`` and ``meta.json`` (format
 version, the key parts in clear, per-submap index / origin / bounds / sizes, the map's counts).
 A map described once (cvsd_ros.map_description: fpfh) stores its description once (dense
-points and features) and each submap's superpoints as rows into its footprint, but no points:
-`load` lays the map's own points out again (the key's fingerprint is theirs) and checks the
-layout against the stored one. A map described submap by submap (cvsd) stores every submap's
-points and descriptors. Nothing is pickled. An entry is written into a temporary directory beside it and renamed into place, so
+points and features), each submap's footprint, point count and superpoints (rows into its
+footprint), but no points: `load` needs nothing but the entry (the key's fingerprint names the
+map's points), finds each footprint's rows of the description again and checks their count
+against the stored one. A map described submap by submap (cvsd) stores every submap's points
+and descriptors. Nothing is pickled. An entry is written into a temporary directory beside it and renamed into place, so
 a reader sees a whole entry or none; a crash leaves at most a ``.tmp-*`` directory, removed by
 the next save of that key.
 
@@ -35,7 +36,7 @@ describes the map again and `save` replaces the entry.
 
     cache = MapCache("~/.cache/cvsd_ros/maps")
     key = cache_key(map_fingerprint(points, settings), registrator)
-    prepared = cache.load(key, points)
+    prepared = cache.load(key)
     if prepared is None:
         prepared = build_map(points, settings, registrator)
         cache.save(key, prepared)
@@ -66,7 +67,7 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "MapCache", "CacheKey", "cache_key", "key
            "checkpoint_identity", "default_cache_dir"]
 
 FORMAT = "cvsd_ros.map_cache"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 TENSORS_FILE = "tensors.safetensors"
 META_FILE = "meta.json"
 _HASH_CHUNK = 1 << 20
@@ -270,13 +271,11 @@ class MapCache:
 
     # -- reading ----------------------------------------------------------------------------
 
-    def load(self, key: CacheKey | str, points: np.ndarray | None = None) -> SubmapMap | None:
+    def load(self, key: CacheKey | str) -> SubmapMap | None:
         """The prepared map stored under `key`, or None (reason in `last_reason`). A CacheKey
-        is also checked part by part against the entry's metadata. An entry of a map described
-        once holds no points (they would be stored six times over): `points`, the map's own
-        (the key's fingerprint is theirs), are laid out again around the stored description."""
+        is also checked part by part against the entry's metadata."""
         try:
-            prepared = self._load(key, points)
+            prepared = self._load(key)
         except _Miss as miss:
             self.last_reason = str(miss)
             self.log(f"map cache: {self.last_reason}")
@@ -292,7 +291,7 @@ class MapCache:
         """Why the latest load missed, as a sentence for a log line ("" after a hit)."""
         return self.last_reason
 
-    def _load(self, key: CacheKey | str, points: np.ndarray | None) -> SubmapMap:
+    def _load(self, key: CacheKey | str) -> SubmapMap:
         from safetensors import SafetensorError
         from safetensors.torch import load_file
 
@@ -325,7 +324,7 @@ class MapCache:
         if meta.get("tensors_sha256") != _tensors_digest(tensor_path):
             raise _Miss(f"entry {entry.name}: {TENSORS_FILE} does not match the hash in {META_FILE}")
         if "description" in meta:
-            return _with_fine_surface(_restore_described_once(entry.name, meta, tensors, points), meta, tensors)
+            return _with_fine_surface(_restore_described_once(entry.name, meta, tensors), meta, tensors)
         submaps = []
         for k, info in enumerate(meta["submaps"]):
             prefix = f"submap.{k}."
@@ -428,7 +427,7 @@ class MapCache:
 
 def _described_once_tensors(prepared: SubmapMap) -> tuple[dict, list, dict]:
     """A map described once: its description once, each submap's superpoints (rows into its
-    footprint) and layout; no points (the map has them) and no per-submap copies."""
+    footprint) and layout; no points and no per-submap copies."""
     description = prepared.description
     tensors = {"description.points": description.points.contiguous(),
                "description.codes": description.codes.contiguous()}
@@ -436,27 +435,26 @@ def _described_once_tensors(prepared: SubmapMap) -> tuple[dict, list, dict]:
     for k, submap in enumerate(prepared.submaps):
         tensors[f"submap.{k}.superpoints"] = torch.from_numpy(np.ascontiguousarray(submap.superpoints, np.int32))
         submaps.append({"index": int(submap.index), "origin": [float(v) for v in submap.origin],
-                        "bounds": [float(b) for b in submap.bounds], "num_rows": int(submap.rows.size),
-                        "num_superpoints": int(submap.superpoints.size)})
+                        "bounds": [float(b) for b in submap.bounds], "num_points": int(submap.num_points),
+                        "num_rows": int(submap.rows.size), "num_superpoints": int(submap.superpoints.size)})
     extra = {"description": {"centre": [float(v) for v in description.centre], "num_points": len(description),
                              "feature_dim": int(description.codes.shape[1]),
                              "num_input_points": int(description.num_input_points),
                              "tile_size": float(description.tile_size), "margin": float(description.margin),
                              "seconds": float(description.seconds)},
              "layout": {"settings": dataclasses.asdict(prepared.settings) if prepared.settings else None,
-                        "min_points": int(prepared.min_points)}}
+                        "min_points": int(prepared.min_points),
+                        "far": [float(v) for v in prepared.far_edge]}}
     return tensors, submaps, extra
 
 
-def _restore_described_once(name: str, meta: dict, tensors: dict, points: np.ndarray | None) -> SubmapMap:
+def _restore_described_once(name: str, meta: dict, tensors: dict) -> SubmapMap:
     from cvsd_ros.map_description import MapDescription
-    from cvsd_ros.prior_map import MapSettings, build_map
+    from cvsd_ros.prior_map import MapSettings, restore_described_once
 
-    if points is None:
-        raise _Miss(f"entry {name} holds a map described once: loading it needs the map's points")
     layout = meta.get("layout", {})
-    if not layout.get("settings"):
-        raise _Miss(f"entry {name}: no map settings in {META_FILE}")
+    if not layout.get("settings") or "far" not in layout:
+        raise _Miss(f"entry {name}: no map layout in {META_FILE}")
     info = meta["description"]
     for needed in ("description.points", "description.codes"):
         if needed not in tensors:
@@ -475,20 +473,13 @@ def _restore_described_once(name: str, meta: dict, tensors: dict, points: np.nda
         if value is None:
             raise _Miss(f"entry {name}: tensors missing (submap.{k}.superpoints)")
         superpoints.append(value.numpy().astype(np.int64))
-    settings = MapSettings(**layout["settings"])
     try:
-        prepared = build_map(points, settings, None, str(meta["map"]["fingerprint"]), description=description,
-                             superpoints=superpoints, min_points=int(layout["min_points"]))
-    except ValueError as exc:
-        raise _Miss(f"entry {name}: does not fit this map ({exc})") from None
-    stored = [(s["index"], tuple(s["bounds"]), s["num_rows"]) for s in meta["submaps"]]
-    restored = [(s.index, tuple(s.bounds), int(s.rows.size)) for s in prepared.submaps]
-    if stored != restored:
-        raise _Miss(f"entry {name}: the map's layout differs from the stored one")
-    if prepared.num_points != int(meta["map"]["num_points"]):
-        raise _Miss(f"entry {name}: the map's points differ from the stored ones")
-    prepared.describe_seconds = float(meta["map"]["describe_seconds"])
-    return prepared
+        return restore_described_once(
+            str(meta["map"]["fingerprint"]), int(meta["map"]["num_input_points"]), int(meta["map"]["num_points"]),
+            MapSettings(**layout["settings"]), description, meta["submaps"], np.asarray(layout["far"], np.float64),
+            superpoints, int(layout["min_points"]), float(meta["map"]["describe_seconds"]))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise _Miss(f"entry {name}: the stored layout does not fit its description ({exc})") from None
 
 
 def _with_fine_surface(prepared: SubmapMap, meta: dict, tensors: dict) -> SubmapMap:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
 import numpy as np
@@ -24,7 +24,8 @@ import torch
 from cvsd_model.config import RegistrationConfig
 from cvsd_model.descriptors.base import DescriptorBackend, Descriptors, dense_descriptors, make_backend
 
-__all__ = ["MapDescription", "can_describe_once", "describe_map", "DEFAULT_TILE_SIZE"]
+__all__ = ["MapDescription", "can_describe_once", "dense_points", "describe_features", "describe_map",
+           "DEFAULT_TILE_SIZE"]
 
 # [m] edge of the tiles a map's features are computed in: large against the FPFH margin (5.2 m
 # of context on each side costs (1 + 2 * 5.2 / 200)^2 - 1 = 11 % more points than the tile holds;
@@ -44,26 +45,40 @@ class MapDescription:
            [0, 1] such as normalised FPFH, int8 = round(127 f) otherwise): a quarter of float32
            on disk and in memory (a 1 km town: ~5 M points x 33 bins), exact to 0.002 per
            element; `features(rows)` gives them back L2-normalised. A map answers the same from
-           its first start and from the cache, since both read the codes.
+           its first start and from the cache, since both read the codes. None until the
+           features are computed (`describe_features`): the dense points come first.
     """
 
     centre: np.ndarray
     points: torch.Tensor
-    codes: torch.Tensor
+    codes: Optional[torch.Tensor]
     num_input_points: int
     tile_size: float
     margin: float
     seconds: float = 0.0
+    # The float64 dense points (relative to `centre`) until the features are computed from them:
+    # FPFH of the float32-rounded points differs in ~0.1 % of elements (a neighbour on the radius).
+    exact: Optional[np.ndarray] = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
+
+    @property
+    def has_features(self) -> bool:
+        return self.codes is not None
 
     def xy(self) -> np.ndarray:
         """(V, 2) float64 map-frame XY of the dense points."""
         return self.points[:, :2].numpy().astype(np.float64) + self.centre[:2]
 
+    def map_points(self) -> np.ndarray:
+        """(V, 3) float64 map-frame dense points."""
+        return self.points.numpy().astype(np.float64) + self.centre
+
     def features(self, rows: torch.Tensor | None = None) -> torch.Tensor:
         """(R, D) float32 L2-normalised features of `rows` (all rows: None)."""
+        if self.codes is None:
+            raise RuntimeError("the map description has no features yet (describe_features)")
         codes = self.codes if rows is None else self.codes.index_select(0, rows)
         scale = 255.0 if codes.dtype == torch.uint8 else 127.0
         return torch.nn.functional.normalize(codes.to(torch.float32) / scale, dim=1)
@@ -77,12 +92,23 @@ class MapDescription:
         return dense_descriptors(local, self.features(index),
                                  torch.from_numpy(np.asarray(superpoints, dtype=np.int64)), len(rows))
 
-    def superpoint_descriptors(self, rows: np.ndarray, superpoints: np.ndarray, origin: np.ndarray) -> Descriptors:
-        """Only the superpoints of that submap (what the descriptor screen reads): no dense copy."""
-        index = torch.from_numpy(np.asarray(rows, dtype=np.int64)[np.asarray(superpoints, dtype=np.int64)])
-        shift = torch.from_numpy((self.centre - np.asarray(origin, dtype=np.float64)).astype(np.float32))
-        return Descriptors(points=self.points.index_select(0, index) + shift,
-                           features=self.features(index), num_input_points=len(rows))
+    def superpoint_descriptors(self, submaps: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[Descriptors]:
+        """Only the superpoints of each (rows, superpoints, origin) submap (what the descriptor
+        screen reads; no dense copy), gathered for all of them at once (one gather and one
+        normalisation: 625 submaps of a 1 km town in ~0.3 s against ~4 s one by one)."""
+        if not submaps:
+            return []
+        picked = [np.asarray(rows)[np.asarray(superpoints, dtype=np.int64)] for rows, superpoints, _ in submaps]
+        index = torch.from_numpy(np.concatenate(picked).astype(np.int64))
+        points, features = self.points.index_select(0, index), self.features(index)
+        out, begin = [], 0
+        for (rows, _, origin), rows_picked in zip(submaps, picked):
+            end = begin + len(rows_picked)
+            shift = torch.from_numpy((self.centre - np.asarray(origin, dtype=np.float64)).astype(np.float32))
+            out.append(Descriptors(points=points[begin:end] + shift, features=features[begin:end],
+                                   num_input_points=len(rows)))
+            begin = end
+        return out
 
 
 def quantize(features: np.ndarray) -> np.ndarray:
@@ -121,18 +147,38 @@ def _tile_features(context: np.ndarray, core: np.ndarray) -> np.ndarray:
     return _WORKER_BACKEND.dense_features(torch.from_numpy(context))[torch.from_numpy(core)].numpy()
 
 
-def describe_map(points: np.ndarray, registrator, tile_size: float = DEFAULT_TILE_SIZE, workers: int = 1,
-                 progress: Callable[[int, int], None] | None = None,
-                 cancelled: Callable[[], bool] = lambda: False) -> MapDescription:
-    """The dense points and features of a whole map ((N, 3+) map-frame points), each computed once.
-
-    The dense points are made from the whole map at once (one voxel grid); features tile by tile,
-    each tile's points with `describe_margin` of context. progress(done, total) after each tile;
-    cancelled() is checked between tiles (raises cvsd_ros.prior_map.Cancelled).
-    """
+def dense_points(points: np.ndarray, registrator) -> MapDescription:
+    """The dense points of a whole map ((N, 3+) map-frame points, one voxel grid): a description
+    without features yet (`codes` None). They are also the map's fine-stage target
+    (cvsd_ros.prior_map.fine_target), so a map can answer before its features exist."""
     import time
 
     from cvsd_model.registration import prepare_points
+
+    backend = registrator.backend
+    if backend.describe_margin is None:
+        raise ValueError(f"the {backend.name} backend cannot describe a map piece by piece (no describe margin)")
+    start = time.perf_counter()
+    # The layout drops tiles too small for the recipe (prior_map.lay_out_described_once).
+    pts = prepare_points(points, 1, torch.device("cpu"))
+    xyz = pts[:, :3].to(torch.float64).numpy()
+    centre = np.zeros(3)
+    centre[:2] = np.round((xyz[:, :2].min(axis=0) + xyz[:, :2].max(axis=0)) / 2)
+    voxels = backend.dense_voxels(torch.from_numpy(np.c_[xyz - centre, pts[:, 3:].numpy()]))
+    return MapDescription(centre=centre, points=voxels.to(torch.float32), codes=None,
+                          num_input_points=int(pts.shape[0]), tile_size=0.0, margin=float(backend.describe_margin),
+                          seconds=time.perf_counter() - start, exact=voxels.numpy())
+
+
+def describe_features(description: MapDescription, registrator, tile_size: float = DEFAULT_TILE_SIZE,
+                      workers: int = 1, progress: Callable[[int, int], None] | None = None,
+                      cancelled: Callable[[], bool] = lambda: False) -> MapDescription:
+    """Fill in the features of `description`'s dense points (in place), tile by tile, each tile
+    with `describe_margin` of context, from the exact (float64) dense points where the
+    description still has them, else from its float32 points. progress(done, total) after each tile;
+    cancelled() is checked between tiles (raises cvsd_ros.prior_map.Cancelled)."""
+    import time
+
     from cvsd_ros.prior_map import Cancelled
 
     backend = registrator.backend
@@ -143,12 +189,7 @@ def describe_map(points: np.ndarray, registrator, tile_size: float = DEFAULT_TIL
         raise ValueError(f"describe tile_size must exceed twice the describe margin ({2 * margin:.1f} m), "
                          f"got {tile_size}")
     start = time.perf_counter()
-    pts = prepare_points(points, registrator.config.min_points, torch.device("cpu"))
-    xyz = pts[:, :3].to(torch.float64).numpy()
-    centre = np.zeros(3)
-    centre[:2] = np.round((xyz[:, :2].min(axis=0) + xyz[:, :2].max(axis=0)) / 2)
-    voxels = backend.dense_voxels(torch.from_numpy(np.c_[xyz - centre, pts[:, 3:].numpy()]))
-    local = voxels.numpy()
+    local = description.exact if description.exact is not None else description.points.to(torch.float64).numpy()
     xy = local[:, :2]
     features = None
     jobs = []
@@ -195,12 +236,18 @@ def describe_map(points: np.ndarray, registrator, tile_size: float = DEFAULT_TIL
                     progress(done, total)
     if features is None:
         raise ValueError("the map has no points to describe")
-    return MapDescription(
-        centre=centre,
-        points=torch.from_numpy(local.astype(np.float32)),
-        codes=torch.from_numpy(features),
-        num_input_points=int(pts.shape[0]),
-        tile_size=float(tile_size),
-        margin=float(margin),
-        seconds=time.perf_counter() - start,
-    )
+    description.codes = torch.from_numpy(features)
+    description.exact = None
+    description.tile_size = float(tile_size)
+    description.margin = float(margin)
+    description.seconds += time.perf_counter() - start
+    return description
+
+
+def describe_map(points: np.ndarray, registrator, tile_size: float = DEFAULT_TILE_SIZE, workers: int = 1,
+                 progress: Callable[[int, int], None] | None = None,
+                 cancelled: Callable[[], bool] = lambda: False) -> MapDescription:
+    """The dense points and features of a whole map ((N, 3+) map-frame points), each computed
+    once: `dense_points`, then `describe_features`."""
+    return describe_features(dense_points(points, registrator), registrator, tile_size=tile_size, workers=workers,
+                             progress=progress, cancelled=cancelled)

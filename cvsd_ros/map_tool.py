@@ -45,7 +45,7 @@ def prepare(map_path: str | Path, cache_dir: str | Path, params_file: str | Path
     from cvsd_model.registration import Registrator
     from cvsd_ros.map_cache import MapCache, cache_key
     from cvsd_ros.node_params import node_recipe_and_map_settings
-    from cvsd_ros.prior_map import attach_fine_surface, build_map, map_fingerprint
+    from cvsd_ros.prior_map import attach_fine_surface, build_map, fine_target, map_fingerprint
 
     start = time.perf_counter()
     recipe, settings = node_recipe_and_map_settings(Path(params_file) if params_file else None)
@@ -54,7 +54,7 @@ def prepare(map_path: str | Path, cache_dir: str | Path, params_file: str | Path
     fingerprint = map_fingerprint(points, settings)
     key = cache_key(fingerprint, registrator)
     cache = MapCache(cache_dir)
-    prepared = None if force else cache.load(key, points)
+    prepared = None if force else cache.load(key)
     cached_before = prepared is not None
     if prepared is None:
         prepared = build_map(points, settings, registrator, fingerprint, workers=workers, progress=progress)
@@ -65,7 +65,7 @@ def prepare(map_path: str | Path, cache_dir: str | Path, params_file: str | Path
             import numpy as np
 
             finite = points[np.isfinite(points[:, :3]).all(axis=1)]
-            attach_fine_surface(prepared, registrator.fine_map_target(finite), config.fine)
+            attach_fine_surface(prepared, fine_target(prepared, registrator, finite), config.fine)
         cache.save(key, prepared)
     entry = cache.path(key)
     return PrepareReport(

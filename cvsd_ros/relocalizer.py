@@ -46,7 +46,7 @@ import torch
 
 from cvsd_model.registration import Registrator, RegistrationResult
 from cvsd_ros.prior_map import (Cancelled, MapSettings, Submap, SubmapMap, attach_fine_surface, build_map,
-                                describe_submaps, map_fingerprint,
+                                describe_submaps, fine_target, map_fingerprint,
                                 split_into_submaps, voxel_downsample)
 from cvsd_model.verify import distinct, distinct_matrix, exclusive_confidence, information_covariance
 from cvsd_ros.pose_covariance import MAX_VARIANCE, CovarianceFloor, covariance_at_base, pose_covariance
@@ -364,8 +364,7 @@ class Relocalizer:
             return np.zeros((0, 3))
         if target is not None:
             return target.points
-        points = np.concatenate([s.points[:, :3] + s.origin.astype(np.float32) for s in current.submaps])
-        return np.unique(np.round(points, 4), axis=0)
+        return current.map_points()
 
     def set_hint(self, hint: Hint | None, T_odom_base: Optional[np.ndarray] = None, min_radius: float = 0.0) -> float:
         """Anchor the search on a pose hint (None: forget every anchor, search the whole map).
@@ -424,7 +423,7 @@ class Relocalizer:
                 from cvsd_ros.map_cache import cache_key
 
                 key = cache_key(fingerprint, self.registrator)
-                prepared = self.map_cache.load(key, points)
+                prepared = self.map_cache.load(key)
                 cached = prepared is not None
             if prepared is None:
                 prepared = build_map(points, self.map_settings, self.registrator, fingerprint, describe=False)
@@ -442,15 +441,13 @@ class Relocalizer:
             from cvsd_ros.bev_search import BevIndex
 
             bev = BevIndex(finite, self.place_search)
-        target = None
-        if self.registrator.config.fine.enabled:
-            # Starts are aligned and verified against the whole map (one target, not one per
-            # submap: a scan near a tile's edge is judged by all the map around it).
-            target = self.registrator.fine_map_target(finite)
-            if self.registrator.config.verify.enabled:
-                # Computed here, in the map worker, not in a query; kept with the map (and its
-                # cache entry): a neighbour search over every map point, ~20 s for 5 M points.
-                attach_fine_surface(prepared, target, self.registrator.config.fine)
+        # Starts are aligned and verified against the whole map (one target, not one per
+        # submap: a scan near a tile's edge is judged by all the map around it).
+        target = fine_target(prepared, self.registrator, finite)
+        if target is not None and self.registrator.config.verify.enabled:
+            # Computed here, in the map worker, not in a query; kept with the map (and its
+            # cache entry): a neighbour search over every map point, ~20 s for 5 M points.
+            attach_fine_surface(prepared, target, self.registrator.config.fine)
         lo = np.min([s.bounds[:2] for s in prepared.submaps], axis=0)
         hi = np.max([s.bounds[2:] for s in prepared.submaps], axis=0)
         with self._lock:
@@ -487,7 +484,7 @@ class Relocalizer:
         with self._lock:
             self._stats.map_descriptors = "describing"
         try:
-            describe_submaps(prepared, prepared.reduced, self.registrator,
+            describe_submaps(prepared, self.registrator,
                              cancelled=lambda: self._closed or self._map is not prepared)
         except Cancelled:
             return
@@ -497,7 +494,6 @@ class Relocalizer:
                 self._stats.map_descriptors = "failed"
                 self._stats.last_error = f"map{(' ' + source) if source else ''}: describing: {exc}"
             return
-        prepared.reduced = None
         prepared.describe_seconds += time.perf_counter() - began
         if key is not None:
             try:
@@ -533,7 +529,7 @@ class Relocalizer:
         return in_region
 
     def _start_poses(self, current: SubmapMap, region: SearchRegion, job: QueryJob,
-                     bev) -> list[tuple[Submap, np.ndarray, str]]:
+                     bev, target) -> list[tuple[Submap, np.ndarray, str]]:
         """Poses to start the fine stage from, with the submap to align against: the prediction
         (tracking), else the places the BEV search finds (cvsd_ros.bev_search) in the region.
         A place is a level base pose (base_frame's z is up, REP 103), so a sensor tilted in
@@ -561,11 +557,11 @@ class Relocalizer:
                                                     place.y - region.centre_xy[1]) > region.radius:
                 continue
             submap = min(current.submaps, key=lambda s: math.hypot(s.origin[0] - place.x, s.origin[1] - place.y))
-            local = submap.points
-            near = np.hypot(local[:, 0] + submap.origin[0] - place.x, local[:, 1] + submap.origin[1] - place.y) < 20.0
-            # Height: the ground under the place in the map, less the ground under the base in
-            # the query (a LiDAR's own height is unknown here).
-            z = (np.percentile(local[near, 2], 5) + submap.origin[2] if near.any() else 0.0) - query_ground
+            # Height: the ground under the place in the map (the fine-stage target, the whole map
+            # at the fine stage's spacing), less the ground under the base in the query (a
+            # LiDAR's own height is unknown here).
+            near = target.points[target.near(place.x, place.y, 20.0), 2]
+            z = (float(np.percentile(near, 5)) if near.size else 0.0) - query_ground
             T = np.eye(4)
             T[:2, :2] = [[math.cos(place.yaw), -math.sin(place.yaw)], [math.sin(place.yaw), math.cos(place.yaw)]]
             T[:3, 3] = [place.x, place.y, z]
@@ -722,7 +718,7 @@ class Relocalizer:
                 timings[name] = timings.get(name, 0.0) + now - mark
                 mark = now
 
-            starts = self._start_poses(current, region, job, bev)
+            starts = self._start_poses(current, region, job, bev, prepared[1])
             lap("starts")
             settled, query, rays = False, None, None
             if verifying:
@@ -755,7 +751,7 @@ class Relocalizer:
             query_rate = 0.0  # this query's own seconds per submap point, once one registration ran
 
             def fits(submap: Submap | None = None) -> bool:
-                size = len(submap.points) if submap is not None else min(len(s.points) for s in current.submaps)
+                size = submap.num_points if submap is not None else min(s.num_points for s in current.submaps)
                 rate = max(self._register_rate, query_rate)
                 return not verifying or time.perf_counter() + rate * size < deadline
 
@@ -797,7 +793,7 @@ class Relocalizer:
                     failures.append(str(exc))
                     continue
                 finally:
-                    query_rate = max(query_rate, (time.perf_counter() - began) / max(len(submap.points), 1))
+                    query_rate = max(query_rate, (time.perf_counter() - began) / max(submap.num_points, 1))
                     self._register_rate = 0.5 * self._register_rate + 0.5 * query_rate
                 T_map_sensor = np.asarray(result.transform, dtype=np.float64).copy()
                 T_map_sensor[:3, 3] += submap.origin
@@ -877,8 +873,7 @@ class Relocalizer:
             # A map installed but not described (stopped while describing, or loaded with
             # background=True before the workers ran) is described by the map worker now.
             current = self._map
-            if current is not None and not current.described and current.reduced is not None \
-                    and self._describe_slot is None:
+            if current is not None and not current.described and self._describe_slot is None:
                 key = None
                 if self.map_cache is not None:
                     from cvsd_ros.map_cache import cache_key

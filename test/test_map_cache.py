@@ -65,8 +65,14 @@ def assert_same_map(a, b) -> None:
         assert s.index == t.index
         np.testing.assert_array_equal(s.origin, t.origin)
         assert s.bounds == t.bounds
-        np.testing.assert_array_equal(s.points, t.points)
-        assert s.points.dtype == t.points.dtype == np.float32
+        assert s.num_points == t.num_points
+        if a.description is None:
+            np.testing.assert_array_equal(s.points, t.points)
+            assert s.points.dtype == t.points.dtype == np.float32
+        else:      # described once: no points per submap, rows of the description
+            assert s.points is None and t.points is None
+            np.testing.assert_array_equal(s.rows, t.rows)
+            np.testing.assert_array_equal(s.superpoints, t.superpoints)
         full_s, full_t = a.descriptors_of(s), b.descriptors_of(t)
         for one, other in ((s.descriptors, t.descriptors), (full_s, full_t)):
             assert torch.equal(one.points, other.points)
@@ -80,20 +86,20 @@ def assert_same_map(a, b) -> None:
 def test_round_trip_equal_and_registers_the_same(tmp_path, map_points, prepared, registrator):
     cache = MapCache(tmp_path / "maps")
     key = cache_key(map_fingerprint(map_points, SETTINGS), registrator)
-    assert cache.load(key, map_points) is None and "no entry" in cache.last_reason
+    assert cache.load(key) is None and "no entry" in cache.last_reason
     entry = cache.save(key, prepared)
     assert entry == tmp_path / "maps" / key.digest
     assert sorted(p.name for p in entry.iterdir()) == ["meta.json", "tensors.safetensors"]
-    loaded = cache.load(key, map_points)
+    loaded = cache.load(key)
     assert loaded is not None and cache.last_reason == ""
     assert_same_map(prepared, loaded)
     # The loaded descriptors are usable as they are: the same registration result.
-    query = prepared.submaps[0].points
+    query = prepared.map_points()[:, :3] - prepared.submaps[0].origin   # the map near submap 0, its frame
+    query = query[np.linalg.norm(query[:, :2], axis=1) < 20.0]
     a = registrator.register(query, prepared.descriptors_of(prepared.submaps[0]))
     b = registrator.register(query, loaded.descriptors_of(loaded.submaps[0]))
     np.testing.assert_array_equal(a.transform, b.transform)
-    if prepared.description is not None:  # no points in the entry: they come from the map again
-        assert cache.load(key) is None and "needs the map's points" in cache.last_reason
+    if prepared.description is not None:  # no points in the entry: the description's rows
         assert "submap.0.points" not in safetensors_names(entry)
     # The metadata is plain JSON with the key parts in clear.
     meta = json.loads((entry / "meta.json").read_text())
@@ -241,16 +247,16 @@ def test_damaged_entry_is_ignored_with_a_reason_and_rewritten(tmp_path, map_poin
     elif damage == "shape_mismatch":
         meta["submaps"][0]["num_rows" if "description" in meta else "num_points"] += 1
         meta_path.write_text(json.dumps(meta))
-    assert cache.load(key, map_points) is None
+    assert cache.load(key) is None
     reason = cache.last_reason
     expected = {"truncate_tensors": "corrupt", "flip_tensor_byte": "does not match the hash",
                 "bad_json": "not valid JSON", "no_meta": "no meta.json", "other_version": "format version",
                 "other_key_parts": "key parts differ (recipe)",
-                "shape_mismatch": "layout differs" if prepared.description is not None else "points shape"}[damage]
+                "shape_mismatch": "rows of the description" if prepared.description is not None else "points shape"}[damage]
     assert expected in reason, reason
     assert logged and expected in logged[-1]
     cache.save(key, prepared)                     # rewritten in place
-    loaded = cache.load(key, map_points)
+    loaded = cache.load(key)
     assert loaded is not None, cache.last_reason
     assert_same_map(prepared, loaded)
 
@@ -274,10 +280,10 @@ def test_save_is_atomic_an_interrupted_save_keeps_the_old_entry(tmp_path, map_po
         cache.save(key, newer)
     monkeypatch.undo()
     assert [p.name for p in tmp_path.iterdir()] == [key.digest]   # no temporary left behind
-    still = cache.load(key, map_points)
+    still = cache.load(key)
     assert still is not None and still.describe_seconds == pytest.approx(prepared.describe_seconds)
     cache.save(key, newer)                                        # a completed save replaces it
-    assert cache.load(key, map_points).describe_seconds == pytest.approx(newer.describe_seconds)
+    assert cache.load(key).describe_seconds == pytest.approx(newer.describe_seconds)
     assert [p.name for p in tmp_path.iterdir()] == [key.digest]
 
 
@@ -300,3 +306,22 @@ def test_map_cache_does_not_import_the_relocalizer():
     imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)} | \
         {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
     assert "cvsd_ros.prior_map" in imported and "cvsd_ros.relocalizer" not in imported
+
+
+def test_a_start_from_the_cache_answers_with_the_same_fine_target(tmp_path, map_points, registrator):
+    """A map described once holds no points per submap, and its fine-stage target is its
+    description's dense points: a first start and a start from the entry (which holds no map
+    points) align against the same target."""
+    from cvsd_ros.relocalizer import Relocalizer
+
+    registrator = Registrator(**recipe(registrator.test_recipe, **{"fine.enabled": True}))
+    first = Relocalizer(registrator, SETTINGS, map_cache=MapCache(tmp_path))
+    built = first.load_map(map_points)
+    again = Relocalizer(registrator, SETTINGS, map_cache=MapCache(tmp_path))
+    restored = again.load_map(map_points)
+    assert again.last_map_from_cache, again.map_cache.last_reason
+    if built.description is not None:
+        assert all(s.points is None and s.num_points > 0 for s in built.submaps + restored.submaps)
+        assert sorted(map(tuple, first._target.points)) == sorted(map(tuple, built.description.map_points()))
+    np.testing.assert_array_equal(first._target.points, again._target.points)
+    np.testing.assert_array_equal(first._target.normals, again._target.normals)

@@ -81,7 +81,8 @@ def test_submaps_hold_what_describing_each_alone_gives_away_from_their_borders(m
     for submap, rows in zip(built.submaps, alone_rows):
         full = built.descriptors_of(submap)
         alone_points = np.c_[reduced[rows, :3].astype(np.float64) - centre, reduced[rows, 3]]
-        assert len(rows) == len(submap.points)
+        # No copy of the tile's points: its count, and rows into the description.
+        assert submap.points is None and len(rows) == submap.num_points
         alone = backend.dense_voxels(torch.from_numpy(alone_points)) + torch.from_numpy(centre)
         alone_features = backend.dense_features(alone - torch.from_numpy(centre))
         mine = full.extras["dense_points"].to(torch.float64) + torch.from_numpy(submap.origin)
@@ -121,14 +122,14 @@ def test_registration_against_a_submap_is_the_same_either_way(map_points):
     assert a.description is not None and b.description is None and b.described
     assert map_fingerprint(map_points, SETTINGS) != map_fingerprint(map_points, per_submap)  # other cache key
     centre = a.submaps[len(a.submaps) // 2]
-    query = centre.points[np.linalg.norm(centre.points[:, :2], axis=1) < 15.0].copy()
+    twin = next(s for s in b.submaps if s.bounds == centre.bounds)
+    query = twin.points[np.linalg.norm(twin.points[:, :2], axis=1) < 15.0].copy()
     angle = np.deg2rad(30.0)
     rotation = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
     query[:, :3] = query[:, :3] @ rotation.T + np.array([2.0, -1.0, 0.0])
     expected = np.eye(4)
     expected[:3, :3] = rotation.T
     expected[:3, 3] = -rotation.T @ np.array([2.0, -1.0, 0.0])
-    twin = next(s for s in b.submaps if s.bounds == centre.bounds)
     for prepared, submap in ((a, centre), (b, twin)):
         result = once.register(query, prepared.descriptors_of(submap), verify_pose=False)
         assert np.linalg.norm(result.transform[:3, 3] - expected[:3, 3]) < 0.1

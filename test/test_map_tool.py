@@ -76,7 +76,9 @@ def test_prepare_writes_the_entry_the_relocalizer_reads(tmp_path, map_points, pa
     prepared = relocalizer.load_map(read_map(map_file))
     monkeypatch.undo()
     assert relocalizer.last_map_from_cache, relocalizer.map_cache.last_reason
-    fresh = registrator.fine_map_target(read_map(map_file)).surface_variation
+    # ... and it is the one of the target built afresh: the map's dense points.
+    fresh = FineTarget(prepared.description.map_points(), registrator.config.fine).surface_variation
+    assert relocalizer._target.size == fresh.size
     np.testing.assert_allclose(relocalizer._target._surface_variation, fresh, rtol=1e-6, atol=1e-7)
     assert len(prepared.submaps) == report.submaps and len(prepared.description) == report.description_rows
     again = map_tool.prepare(map_file, tmp_path / "cache", params_file)
@@ -109,7 +111,7 @@ def test_an_interrupted_prepare_leaves_no_entry(tmp_path, map_points, params_fil
     recipe, settings = node_recipe_and_map_settings(params_file)
     key = cache_key(map_fingerprint(read_map(map_file), settings), Registrator(load_config(**recipe)))
     cache = MapCache(tmp_path / "cache")
-    assert cache.load(key, read_map(map_file)) is None and "no entry" in cache.last_reason
+    assert cache.load(key) is None and "no entry" in cache.last_reason
     assert map_tool.main(["inspect", str(tmp_path / "cache")]) in (0, 2)
     # Nothing under the cache directory that looks like an entry (only a save's .tmp-* may be left).
     left = list((tmp_path / "cache").iterdir()) if (tmp_path / "cache").is_dir() else []
@@ -129,7 +131,8 @@ def test_a_tile_directory_is_the_same_map_as_the_merged_file(tmp_path, map_point
     registrator = Registrator(load_config(**{**recipe, "matching.num_superpoints": 256}))
     from_tiles, merged = build_map(loaded, settings, registrator), build_map(map_points, settings, registrator)
     assert from_tiles.num_points == merged.num_points and len(from_tiles.submaps) == len(merged.submaps)
-    np.testing.assert_allclose(np.sort(from_tiles.submaps[0].points, axis=0), np.sort(merged.submaps[0].points, axis=0),
+    assert [s.num_points for s in from_tiles.submaps] == [s.num_points for s in merged.submaps]
+    np.testing.assert_allclose(np.sort(from_tiles.map_points(), axis=0), np.sort(merged.map_points(), axis=0),
                                atol=1e-4)
 
 

@@ -426,6 +426,7 @@ def test_map_cache_hit_on_restart(context, town, tmp_path):
     try:
         assert first.relocalizer.stats().map_cache_hits == 0 and first.relocalizer.map is not None
         submaps = [s.descriptors.features.clone() for s in first.relocalizer.map.submaps]
+        first_x = float(first.relocalizer.map.map_points()[:, 0].mean())
     finally:
         first.destroy_node()
     assert any((tmp_path / "cache").iterdir())
@@ -452,8 +453,8 @@ def test_map_cache_hit_on_restart(context, town, tmp_path):
     third = build_node(context, params, start_worker=False)
     try:
         assert third.relocalizer.stats().map_cache_hits == 0
-        points = np.concatenate([s.points[:, :3] + s.origin for s in third.relocalizer.map.submaps])
-        assert float(points[:, 0].mean()) == pytest.approx(float(town[:, 0].mean()) + 0.5, abs=0.1)
+        points = third.relocalizer.map.map_points()
+        assert float(points[:, 0].mean()) == pytest.approx(first_x + 0.5, abs=0.1)
     finally:
         third.destroy_node()
     # A recipe key that describing reads (the superpoint count) changed: described again.

@@ -350,8 +350,8 @@ def test_map_descriptors_are_cached_per_map(monkeypatch):
     from cvsd_ros import map_description
 
     described = []
-    original = map_description.describe_map
-    monkeypatch.setattr(map_description, "describe_map",
+    original = map_description.describe_features
+    monkeypatch.setattr(map_description, "describe_features",
                         lambda *args, **kwargs: described.append(1) or original(*args, **kwargs))
     registrator = CountingRegistrator(**FAST_RECIPE)
     rng = np.random.default_rng(3)
@@ -592,21 +592,26 @@ def test_stale_queries_are_dropped_and_counted(town, registrator):
     assert [r.job.stamp for r in results] == [0, int(99.5 * 1e9), int(100.2 * 1e9)]
 
 
-def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town):
+def test_a_new_map_is_described_in_the_background_while_the_old_one_serves(town, monkeypatch):
     """The map worker is held inside preparing map B (its fine-stage target, which B needs before
     it can answer); a query meanwhile is answered against A. B then replaces A and is described."""
+    import cvsd_ros.relocalizer as relocalizer_module
+
     class SlowMapRegistrator(Registrator):
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
             self.hold = threading.Event()
             self.holding = threading.Event()
 
-        def fine_map_target(self, points, **kwargs):
-            if threading.current_thread().name == "relocalizer-map" and self.hold.is_set():
-                self.holding.set()
-                assert self.hold_release.wait(60)
-            return super().fine_map_target(points, **kwargs)
+    build_target = relocalizer_module.fine_target
 
+    def slow_fine_target(prepared, registrator, finite):
+        if threading.current_thread().name == "relocalizer-map" and registrator.hold.is_set():
+            registrator.holding.set()
+            assert registrator.hold_release.wait(60)
+        return build_target(prepared, registrator, finite)
+
+    monkeypatch.setattr(relocalizer_module, "fine_target", slow_fine_target)
     registrator = SlowMapRegistrator(PRODUCT_RECIPE)
     registrator.hold_release = threading.Event()
     results, maps = [], []
