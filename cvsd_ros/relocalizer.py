@@ -417,6 +417,18 @@ class Relocalizer:
         with self._lock:
             if self._map is None:
                 self._stats.state = "describing_map"
+        finite = points[np.isfinite(points[:, :3]).all(axis=1)]
+        bev_job = None
+        if self.place_search is not None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            from cvsd_ros.bev_search import BevIndex
+
+            # The BEV index needs only the points: it is built while the map is prepared or read
+            # from the cache (torch and numpy release the GIL, so on 2 cores the two overlap).
+            pool = ThreadPoolExecutor(1, thread_name_prefix="bev-index")
+            bev_job = pool.submit(BevIndex, finite, self.place_search)
+            pool.shutdown(wait=False)
         try:
             prepared, cached = None, False
             if self.map_cache is not None:
@@ -435,12 +447,6 @@ class Relocalizer:
                 self._stats.last_error = f"map{(' ' + source) if source else ''}: {exc}"
                 self._stats.state = self._stats.state if self._map is not None else "waiting_for_map"
             raise
-        finite = points[np.isfinite(points[:, :3]).all(axis=1)]
-        bev = None
-        if self.place_search is not None:
-            from cvsd_ros.bev_search import BevIndex
-
-            bev = BevIndex(finite, self.place_search)
         # Starts are aligned and verified against the whole map (one target, not one per
         # submap: a scan near a tile's edge is judged by all the map around it).
         target = fine_target(prepared, self.registrator, finite)
@@ -448,6 +454,7 @@ class Relocalizer:
             # Computed here, in the map worker, not in a query; kept with the map (and its
             # cache entry): a neighbour search over every map point, ~20 s for 5 M points.
             attach_fine_surface(prepared, target, self.registrator.config.fine)
+        bev = bev_job.result() if bev_job is not None else None
         lo = np.min([s.bounds[:2] for s in prepared.submaps], axis=0)
         hi = np.max([s.bounds[2:] for s in prepared.submaps], axis=0)
         with self._lock:
