@@ -33,7 +33,8 @@ setup(
         (f"share/{PACKAGE}/rviz", glob("rviz/*.rviz")),
         (f"share/{PACKAGE}/config/train", glob("config/train/*.yaml")),
     ],
-    package_data={"cvsd_model": ["defaults/*.yaml", "defaults/train/*.yaml"]},
+    # nuscenes_splits.json: the official nuScenes scene splits (read at run time, no devkit).
+    package_data={"cvsd_model": ["defaults/*.yaml", "defaults/train/*.yaml", "datasets/*.json"]},
     install_requires=runtime_requirements(),
     zip_safe=True,
     maintainer="cvsd_ros maintainers",

@@ -10,7 +10,9 @@ A checkpoint is a directory:
 
 metadata: stage ("init" = random weights, "stage1", "stage2"), steps, data (datasets trained
 on), version (cvsd_model version that wrote it), created (UTC, ISO 8601), trained (false only
-for "init"), notes.
+for "init"), notes, and for a fine-tuned network `init`: what training started from
+({"kind": "scratch", "ablation": "stage2_only"} or {"kind": "checkpoint", "path", "sha256",
+"stage", "steps"}; see cvsd_model.train.stage2).
 
 Weights are never unpickled (no torch.load): safetensors holds raw tensors only, so loading
 a checkpoint cannot run code. Loading checks the format, the config, every tensor name,
@@ -20,6 +22,7 @@ shape and dtype against the network the config describes, and reports all proble
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import json
 import os
 import tempfile
@@ -81,6 +84,15 @@ class CheckpointInfo:
         return total
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (a checkpoint's weights: which file training started from)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def weights_path(path: str | os.PathLike) -> Path:
     """The .safetensors file of a checkpoint given as its directory or the file itself."""
     p = Path(path).expanduser()
@@ -88,8 +100,12 @@ def weights_path(path: str | os.PathLike) -> Path:
 
 
 def save_checkpoint(network: CvsdNetwork, path: str | os.PathLike, *, stage: str, steps: int = 0,
-                    data: Iterable[str] = (), notes: str = "", overwrite: bool = False) -> Path:
-    """Write `network` as checkpoint directory `path`; returns the directory."""
+                    data: Iterable[str] = (), notes: str = "", overwrite: bool = False,
+                    init: dict[str, Any] | None = None) -> Path:
+    """Write `network` as checkpoint directory `path`; returns the directory.
+
+    init: what training started from (JSON-serialisable), stored as metadata["init"].
+    """
     if stage not in STAGES:
         raise ValueError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
     if steps < 0:
@@ -113,6 +129,7 @@ def save_checkpoint(network: CvsdNetwork, path: str | os.PathLike, *, stage: str
             "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
             "trained": stage != "init",
             "notes": notes,
+            **({"init": dict(init)} if init is not None else {}),
         },
     }
     text = json.dumps(document, indent=2, sort_keys=True)
@@ -282,6 +299,11 @@ def describe(info: CheckpointInfo) -> str:
         f"{info.network.descriptor_dim}->{info.network.confidence_projection_dim}, c_eta "
         f"{2 * info.network.confidence_projection_dim}->{info.network.confidence_hidden_dim}->1",
     ]
+    init = meta.get("init")
+    if isinstance(init, dict):
+        started = (f"checkpoint {init.get('path')} (sha256 {init.get('sha256')})" if init.get("kind") == "checkpoint"
+                   else f"{init.get('kind')} (ablation: {init.get('ablation')})")
+        lines.append(f"init         {started}")
     if meta.get("notes"):
         lines.append(f"notes        {meta['notes']}")
     return "\n".join(lines)

@@ -18,8 +18,14 @@ Where the paper is silent:
 - arccos has an infinite derivative at +-1, which a perfectly aligned (or opposite) pair
   reaches: `safe_arccos` keeps the value exact and caps the derivative's magnitude at
   1 / sqrt(ARCCOS_EPS), so theta's gradient stays finite and points the right way;
-- InfoNCE anchors are drawn uniformly without replacement among the N index-aligned points
-  (all of them when N < M_rv).
+- InfoNCE anchors are M_rv index-aligned points in distinct voxels of both views (all such
+  points when fewer): the student gives every point of a voxel the same descriptor, so two
+  anchors in one voxel could not be told apart (cvsd_model.train.voxels);
+- what a mean weighs equally (`average`): "voxel" (default) gives every voxel of view A the
+  same weight, shared among its points (its visible points, for the cross-modal terms);
+  "point" is the plain mean over points. Per voxel is the expectation of PTv3's usual input
+  (Pointcept's GridSample keeps one random point per voxel in training, so its "points" are
+  voxels) and stops near-range voxels, which hold most of a scan's points, from dominating.
 """
 from __future__ import annotations
 
@@ -55,15 +61,37 @@ def cosine(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (F.normalize(a, dim=-1) * F.normalize(b, dim=-1)).sum(-1)
 
 
-def distill_loss(student: torch.Tensor, teacher: torch.Tensor, lambda_mse: float = 0.1) -> torch.Tensor:
-    """Eq. (4): student (|I|, d) raw descriptors Phi_I, teacher (|I|, d) projected Z_I."""
-    return (1.0 - cosine(student, teacher)).mean() + lambda_mse * F.mse_loss(student, teacher)
+#: What a Stage-1 mean weighs equally (Stage1LossConfig.average).
+AVERAGES = ("voxel", "point")
 
 
-def spherical_loss(student: torch.Tensor, teacher: torch.Tensor, margin: float = 0.2) -> torch.Tensor:
-    """Eq. (6): geodesic angle plus a squared hinge beyond `margin` radians."""
+def voxel_weights(voxel: torch.Tensor) -> torch.Tensor:
+    """(P,) weights summing to 1 that give every distinct id of `voxel` (P,) the same total."""
+    _, inverse, counts = torch.unique(voxel, return_inverse=True, return_counts=True)
+    return 1.0 / (counts.index_select(0, inverse).to(torch.float32) * counts.numel())
+
+
+def _mean(values: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """Plain mean (weights None) or the weighted sum with weights that sum to 1."""
+    return values.mean() if weights is None else (values * weights.to(values.dtype)).sum()
+
+
+def distill_loss(student: torch.Tensor, teacher: torch.Tensor, lambda_mse: float = 0.1,
+                 weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. (4): student (|I|, d) raw descriptors Phi_I, teacher (|I|, d) projected Z_I.
+
+    weights (|I|,) summing to 1 replace the mean over rows (None: the plain mean; MSE is then
+    torch's mean over all |I| x d elements, the same as the mean of the per-row means).
+    """
+    squared = ((student - teacher) ** 2).mean(dim=-1)
+    return _mean(1.0 - cosine(student, teacher), weights) + lambda_mse * _mean(squared, weights)
+
+
+def spherical_loss(student: torch.Tensor, teacher: torch.Tensor, margin: float = 0.2,
+                   weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. (6): geodesic angle plus a squared hinge beyond `margin` radians (weights as above)."""
     theta = safe_arccos(cosine(student, teacher))
-    return (theta + F.relu(theta - margin) ** 2).mean()
+    return _mean(theta + F.relu(theta - margin) ** 2, weights)
 
 
 def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float = 0.07) -> torch.Tensor:
@@ -75,9 +103,9 @@ def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float = 0.07) -> tor
     return 0.5 * (F.cross_entropy(logits, labels) + F.cross_entropy(logits.T, labels))
 
 
-def equivariance_loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Eq. (8): mean (1 - cos) over all N index-aligned pairs."""
-    return (1.0 - cosine(a, b)).mean()
+def equivariance_loss(a: torch.Tensor, b: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. (8): mean (1 - cos) over all N index-aligned pairs (weights (N,) as in distill_loss)."""
+    return _mean(1.0 - cosine(a, b), weights)
 
 
 @dataclass(frozen=True)
@@ -92,33 +120,44 @@ class Stage1LossConfig:
     margin: float = 0.2
     temperature: float = 0.07
     num_anchors: int = 2048
+    average: str = "voxel"  # the paper is silent; see the module docstring
 
     def __post_init__(self) -> None:
         if min(self.w_distill, self.w_sph, self.w_infonce, self.w_eq, self.lambda_mse, self.margin) < 0:
             raise ValueError("Stage-1 loss weights, lambda_mse and margin must be >= 0")
         if self.temperature <= 0 or self.num_anchors < 2:
             raise ValueError("temperature must be > 0 and num_anchors >= 2")
+        if self.average not in AVERAGES:
+            raise ValueError(f"loss.average must be one of {', '.join(AVERAGES)}, got {self.average!r}")
 
 
 def stage1_losses(phi_a: torch.Tensor, phi_b: torch.Tensor, z: torch.Tensor, visible: torch.Tensor,
-                  anchors: torch.Tensor, config: Stage1LossConfig) -> dict[str, torch.Tensor]:
+                  anchors: torch.Tensor, config: Stage1LossConfig,
+                  voxel: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Every Stage-1 term and their weighted sum ("total").
 
     phi_a, phi_b (N, d): raw point descriptors of views A and B (index-aligned);
     z (|I|, d): projected teacher features of the visible points `visible` (|I|,) of view A;
-    anchors (M,): point indices for InfoNCE.
+    anchors (M,): point indices for InfoNCE;
+    voxel (N,): each point's voxel id in view A, needed when config.average is "voxel".
     """
+    weights_all = weights_visible = None
+    if config.average == "voxel":
+        if voxel is None or voxel.shape[0] != phi_a.shape[0]:
+            raise ValueError("loss.average voxel needs the (N,) voxel id of every point of view A")
+        weights_all = voxel_weights(voxel)
+        weights_visible = voxel_weights(voxel.index_select(0, visible)) if visible.numel() else None
     student_visible = phi_a.index_select(0, visible)
     if visible.numel():
-        distill = distill_loss(student_visible, z, config.lambda_mse)
-        sph = spherical_loss(student_visible, z, config.margin)
+        distill = distill_loss(student_visible, z, config.lambda_mse, weights_visible)
+        sph = spherical_loss(student_visible, z, config.margin, weights_visible)
     else:  # no point seen by a camera: the cross-modal terms have nothing to say (zero, no NaN)
         distill = sph = phi_a.sum() * 0.0
     terms = {
         "distill": distill,
         "sph": sph,
         "infonce": info_nce(phi_a.index_select(0, anchors), phi_b.index_select(0, anchors), config.temperature),
-        "eq": equivariance_loss(phi_a, phi_b),
+        "eq": equivariance_loss(phi_a, phi_b, weights_all),
     }
     weights = {"distill": config.w_distill, "sph": config.w_sph, "infonce": config.w_infonce, "eq": config.w_eq}
     terms["total"] = sum(weights[k] * terms[k] for k in weights)

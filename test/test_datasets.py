@@ -29,7 +29,7 @@ from cvsd_model.datasets import (
     load_image,
     register_dataset,
 )
-from cvsd_model.teacher.lifting import project_points, visible
+from cvsd_model.teacher.lifting import ViewFeatures, lift_features, project_points, visible
 
 PIXEL_TOL = 1e-3
 
@@ -409,19 +409,26 @@ def test_kitti_odometry_matches_calib_txt(shared_data, tmp_path):
     for root, kwargs in ((tmp_path, {"sequences": ["00"]}), (tmp_path, {}), (sequence, {})):
         dataset = KittiOdometryFrames(root, **kwargs)
         assert dataset.names == ["00/000000", "00/000001"]
-    for index, stem in enumerate(["000000", "000001"]):
+    # Both colour cameras where image_3 exists (000001), image_2 alone where it does not.
+    for index, (stem, names) in enumerate([("000000", ["image_2"]), ("000001", ["image_2", "image_3"])]):
         frame = dataset[index]
         scan = shared_data / "kitti_odometry_00" / "velodyne" / f"{stem}.bin"
         np.testing.assert_array_equal(frame.points, _raw_bin(scan, 4))
-        (camera,) = frame.cameras
-        assert camera.name == "image_2" and camera.image_size == (376, 1241)
-        mask = _assert_same_pixels(frame.points, camera, calib["P2"].reshape(3, 4) @ Tr)
-        assert mask.sum() > 10_000
-    right = KittiOdometryFrames(tmp_path, camera="image_3")
+        assert [c.name for c in frame.cameras] == names
+        for camera in frame.cameras:
+            assert camera.image_size == (376, 1241)
+            assert camera.image_path == sequence / camera.name / f"{stem}.png"
+            P = calib[f"P{camera.name[-1]}"].reshape(3, 4)
+            mask = _assert_same_pixels(frame.points, camera, P @ Tr)
+            assert mask.sum() > 10_000
+    right = KittiOdometryFrames(tmp_path, cameras="image_3")
     assert right.names == ["00/000001"]
     _assert_same_pixels(right[0].points, right[0].cameras[0], calib["P3"].reshape(3, 4) @ Tr)
+    assert [c.name for c in KittiOdometryFrames(tmp_path, cameras=["image_2"])[1].cameras] == ["image_2"]
     with pytest.raises(ValueError, match="image_0 .. image_3"):
-        KittiOdometryFrames(tmp_path, camera="image_5")
+        KittiOdometryFrames(tmp_path, cameras="image_5")
+    with pytest.raises(ValueError, match="each once"):
+        KittiOdometryFrames(tmp_path, cameras=["image_2", "image_2"])
     # The shared sequence has scans but no images.
     with pytest.raises(FileNotFoundError, match=re.escape(str(shared_data / "kitti_odometry_00"
                                                               / "image_2"))):
@@ -433,6 +440,90 @@ def test_kitti_odometry_matches_calib_txt(shared_data, tmp_path):
     _write_image(lonely / "image_2" / "000009.png", 8, 4, 0)
     with pytest.raises(FileNotFoundError, match="no frame has both"):
         KittiOdometryFrames(lonely)
+
+
+def test_kitti_stereo_frame_lifts_from_both_cameras_and_averages_where_both_see(shared_data, tmp_path):
+    """A point seen by image_2 and image_3 gets the mean of the two cameras' features, each
+    sampled at that camera's own P_i pixel (computed here by hand from calib.txt)."""
+    sequence = _odometry_sequence(shared_data, tmp_path)
+    _write_image(sequence / "image_3" / "000001.png", 1241, 376, 30)  # left 0, right 30
+    calib = _calib_text(shared_data / "kitti_odometry_00" / "calib.txt")
+    Tr = _pad(calib["Tr"].reshape(3, 4))
+    frame = KittiOdometryFrames(tmp_path)[1]
+    assert [c.name for c in frame.cameras] == ["image_2", "image_3"]
+    h, w = 8, 32
+
+    def feature_map(image: np.ndarray) -> torch.Tensor:
+        # channels: cell column, cell row, the image's value (which camera's map it is)
+        rows, cols = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                                    indexing="ij")
+        return torch.stack([cols, rows, torch.full((h, w), float(image[0, 0, 0]))])
+
+    views = [ViewFeatures(feature_map(c.image), c.intrinsics, c.T_cam_lidar, c.image_size) for c in frame.cameras]
+    lifted = lift_features(torch.from_numpy(frame.points[:, :3]), views)
+
+    total = np.zeros((len(frame.points), 3))
+    count = np.zeros(len(frame.points))
+    for key, value in (("P2", 0.0), ("P3", 30.0)):
+        uv, depth = _hand_pixels(frame.points, calib[key].reshape(3, 4) @ Tr)
+        seen = ((depth >= 0.5) & (depth <= 120) & (uv[:, 0] >= -0.5) & (uv[:, 0] < 1241 - 0.5)
+                & (uv[:, 1] >= -0.5) & (uv[:, 1] < 376 - 0.5))
+        # A map linear in the cell index samples to the cell coordinate (border cells clamp).
+        gx = np.clip((uv[:, 0] + 0.5) * w / 1241 - 0.5, 0, w - 1)
+        gy = np.clip((uv[:, 1] + 0.5) * h / 376 - 0.5, 0, h - 1)
+        total[seen] += np.c_[gx, gy, np.full(len(gx), value)][seen]
+        count += seen
+    both, one = np.flatnonzero(count == 2), np.flatnonzero(count >= 1)
+    assert len(both) > 10_000 and len(one) > len(both)  # each camera also sees points the other does not
+    np.testing.assert_array_equal(lifted.index.numpy(), one)
+    np.testing.assert_array_equal(lifted.view_count.numpy(), count)
+    expected = total[one] / count[one, None]
+    np.testing.assert_allclose(lifted.features.numpy(), expected, atol=2e-3)
+    # Where both cameras see a point: the mean of the two cameras' values, and their pixels differ.
+    rows = np.searchsorted(one, both)
+    assert np.allclose(lifted.features[rows, 2].numpy(), 15.0)
+    uv2, _ = _hand_pixels(frame.points[both], calib["P2"].reshape(3, 4) @ Tr)
+    uv3, _ = _hand_pixels(frame.points[both], calib["P3"].reshape(3, 4) @ Tr)
+    assert np.median(np.abs(uv2[:, 0] - uv3[:, 0])) > 5  # stereo disparity: its own P_i
+
+
+def test_nuscenes_named_splits_work_without_the_devkit(tmp_path, monkeypatch):
+    import sys
+
+    from cvsd_model.datasets.nuscenes_splits import official_split, official_splits
+
+    monkeypatch.setitem(sys.modules, "nuscenes", None)  # importing the devkit now fails
+    # The official lists (nuscenes-devkit splits.py): sizes, disjointness, known members.
+    splits = official_splits()
+    assert {k: len(v) for k, v in splits.items() if k in ("train", "val", "test", "mini_train", "mini_val")} == \
+        {"train": 700, "val": 150, "test": 150, "mini_train": 8, "mini_val": 2}
+    assert len(set(splits["train"]) | set(splits["val"]) | set(splits["test"])) == 1000
+    assert splits["mini_val"] == ("scene-0103", "scene-0916")
+    assert "scene-0001" in splits["train"] and "scene-0003" in splits["val"]
+    # Tables of one version with two scenes: scene-0001 (train) holds s0, scene-0003 (val) s1.
+    _write_nuscenes(tmp_path)
+    tables = tmp_path / "v1.0-test"
+    scenes = json.loads((tables / "scene.json").read_text())
+    scenes.append({**scenes[0], "token": "scene1", "name": "scene-0003", "nbr_samples": 1,
+                   "first_sample_token": "s1", "last_sample_token": "s1"})
+    (tables / "scene.json").write_text(json.dumps(scenes))
+    samples = json.loads((tables / "sample.json").read_text())
+    for row in samples:
+        if row["token"] == "s1":
+            row.update(scene_token="scene1", prev="")
+    (tables / "sample.json").write_text(json.dumps(samples))
+    kwargs = {"version": "v1.0-test", "cameras": ("CAM_FRONT",)}
+    assert NuScenesFrames(tmp_path, split="train", **kwargs).names == ["scene-0001/s0"]
+    assert NuScenesFrames(tmp_path, split="val", **kwargs).names == ["scene-0003/s1"]
+    with pytest.raises(ValueError, match="'test' has no scene"):
+        NuScenesFrames(tmp_path, split="test", **kwargs)
+    with pytest.raises(ValueError, match="not an official nuScenes split.*mini_train"):
+        NuScenesFrames(tmp_path, split="trian", **kwargs)
+    # The pair builder takes the same names.
+    from cvsd_model.datasets.pairs import nuscenes_pairs
+
+    assert nuscenes_pairs(tmp_path, "v1.0-test", split="train", min_gap_m=0.0) == []  # one frame
+    assert official_split("val")[0] == "scene-0003"
 
 
 # ------------------------------------------------------------------------------------------

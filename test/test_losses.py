@@ -79,7 +79,7 @@ def test_stage1_total_is_the_paper_weighting_of_each_term():
     visible = torch.tensor([1, 5, 7, 30])
     z = torch.randn(4, 8)
     anchors = torch.arange(0, 40, 4)
-    config = Stage1LossConfig(num_anchors=10)
+    config = Stage1LossConfig(num_anchors=10, average="point")
     terms = stage1_losses(phi_a, phi_b, z, visible, anchors, config)
     assert terms["distill"].item() == pytest.approx(distill_loss(phi_a[visible], z, 0.1).item())
     assert terms["sph"].item() == pytest.approx(spherical_loss(phi_a[visible], z, 0.2).item())
@@ -94,8 +94,41 @@ def test_stage1_total_is_the_paper_weighting_of_each_term():
     assert torch.isfinite(phi_a.grad).all() and phi_a.grad.abs().sum() > 0
 
 
+def test_stage1_average_per_voxel_and_per_point_by_hand():
+    # Points 0-2 share voxel 0 (one descriptor, as the student gives them), point 3 is voxel 1.
+    phi_a = torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    phi_b = torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    voxel = torch.tensor([0, 0, 0, 1])
+    visible = torch.tensor([0, 1, 3])
+    z = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])  # cos to phi_a: 1, 0, 0
+    anchors = torch.tensor([0, 3])
+    point = stage1_losses(phi_a, phi_b, z, visible, anchors, Stage1LossConfig(average="point"))
+    per_voxel = stage1_losses(phi_a, phi_b, z, visible, anchors, Stage1LossConfig(average="voxel"), voxel)
+    # L_eq per point (1 - cos): 0, 0, 0, 1. Point mean 1/4; voxel mean (0 + 1) / 2.
+    assert point["eq"].item() == pytest.approx(1 / 4)
+    assert per_voxel["eq"].item() == pytest.approx(1 / 2)
+    # L_distill per visible point: 1 - cos = 0, 1, 1 and row MSE 0, 1, 1. Point mean 2/3 each;
+    # voxel: voxel 0 holds visible points 0, 1 (mean 1/2), voxel 1 point 3 (1): (1/2 + 1) / 2.
+    assert point["distill"].item() == pytest.approx(2 / 3 + 0.1 * 2 / 3)
+    assert per_voxel["distill"].item() == pytest.approx(0.75 + 0.1 * 0.75)
+    # L_sph: theta 0, pi/2, pi/2; t = pi/2 + (pi/2 - 0.2)^2 per orthogonal pair.
+    t = math.pi / 2 + (math.pi / 2 - 0.2) ** 2
+    assert point["sph"].item() == pytest.approx(2 * t / 3, rel=1e-5)
+    assert per_voxel["sph"].item() == pytest.approx(0.75 * t, rel=1e-5)
+    # InfoNCE runs over the anchors either way.
+    assert point["infonce"].item() == pytest.approx(per_voxel["infonce"].item())
+    # One point per voxel: both averages agree.
+    distinct = stage1_losses(phi_a, phi_b, z, visible, anchors, Stage1LossConfig(average="voxel"),
+                             torch.arange(4))
+    assert distinct["total"].item() == pytest.approx(point["total"].item(), rel=1e-6)
+    with pytest.raises(ValueError, match="voxel id"):
+        stage1_losses(phi_a, phi_b, z, visible, anchors, Stage1LossConfig(average="voxel"))
+
+
 def test_loss_config_rejects_bad_values():
     with pytest.raises(ValueError):
         Stage1LossConfig(temperature=0.0)
     with pytest.raises(ValueError):
         Stage1LossConfig(w_sph=-1.0)
+    with pytest.raises(ValueError, match="voxel, point"):
+        Stage1LossConfig(average="points")

@@ -92,7 +92,7 @@ def test_overfit_on_real_frames_loss_halves_and_student_moves_toward_teacher(fra
     assert desc.features.shape == (64, 32)
     # Metrics: one CSV row per step with every term.
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
-    assert rows[0].split(",") == ["step", "lr", "seconds", "distill", "eq", "infonce", "sph", "total"]
+    assert rows[0].split(",") == ["step", "lr", "seconds", "data_seconds", "distill", "eq", "infonce", "sph", "total"]
     assert len(rows) == 101
     assert any((tmp_path / "run" / "tensorboard").iterdir())
 
@@ -215,3 +215,91 @@ def test_cvsd_train_cli_runs_stage1_on_a_configured_dataset_and_resumes(shared_d
     assert main(["stage1", "--config", str(STAGE1), "--set", "steps=0"]) == 2
     assert main(["stage1", "--output", str(tmp_path / "none"), "--resume"]) == 2
     assert "no training state" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ defaults that reproduce the paper
+class _ConstantTeacher:
+    """Stands in for DINOv2 where only the lifting geometry matters: a constant 4-d map per image."""
+
+    feature_dim = 4
+
+    def __call__(self, images):
+        return torch.ones(len(images), self.feature_dim, 2, 4)
+
+    def cached(self, images):
+        return [None] * len(images)  # nothing cached: the task calls the teacher
+
+
+def _on_axis_frame(xyz: np.ndarray):
+    """A frame whose camera looks down the LiDAR's +z axis (identity extrinsics), 64 x 32 px."""
+    from cvsd_model.datasets import CameraView, LidarCameraFrame
+
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 15.5], [0, 0, 1]])
+    camera = CameraView("cam", np.zeros((32, 64, 3), np.uint8), K, np.eye(4))
+    points = np.c_[xyz, np.zeros(len(xyz))].astype(np.float32)
+    return LidarCameraFrame("synthetic", points, (camera,))
+
+
+def test_default_stage1_data_holds_no_evaluation_sequence():
+    from cvsd_model.datasets.nuscenes_splits import official_split
+    from cvsd_model.datasets.pairs import KITTI_TEST_SEQUENCES, NUSCENES_TEST_SPLIT
+
+    assert KITTI_TEST_SEQUENCES == ("08", "09", "10")  # the paper's KITTI test sequences
+    config = load_train_config(STAGE1)
+    kinds = {}
+    for source in config.data.sources:
+        kinds[source["name"]] = source
+        if source["name"] == "kitti_odometry":
+            assert not set(source["sequences"]) & set(KITTI_TEST_SEQUENCES), source
+            assert source["sequences"] == [f"{s:02d}" for s in range(8)]  # 00-07, as Stage 2
+        elif source["name"] == "nuscenes":
+            scenes = set(official_split(source["split"]))
+            assert not scenes & set(official_split(NUSCENES_TEST_SPLIT)), source
+        else:
+            pytest.fail(f"unexpected default source {source}")
+    assert set(kinds) == {"kitti_odometry", "nuscenes"}  # the paper's Stage-1 data
+
+
+def test_infonce_anchors_are_one_per_voxel_in_both_views():
+    from cvsd_model.train.voxels import unique_voxel_anchors
+
+    # By hand: A voxels {0: 0-2, 1: 3-4, 2: 5}; 3-5 share B voxel 1, so one of them survives.
+    voxel_a, voxel_b = np.array([0, 0, 0, 1, 1, 2]), np.array([0, 0, 0, 1, 1, 1])
+    for seed in range(10):
+        anchors = unique_voxel_anchors(voxel_a, voxel_b, 10, np.random.default_rng(seed))
+        assert len(anchors) == 2 and anchors[0] in (0, 1, 2) and anchors[1] in (3, 4, 5)
+    assert len(unique_voxel_anchors(voxel_a, voxel_b, 1, np.random.default_rng(0))) == 1
+    # Through the Stage-1 batch: 40 voxels of 0.1 m (the paper's), 25 points in each.
+    config = tiny_config()
+    assert config.network_config().backbone.voxel_size == 0.1
+    rng = np.random.default_rng(0)
+    centres = np.c_[np.arange(40) * 0.1 + 0.05, np.full(40, 0.05), np.full(40, 5.05)]
+    xyz = (centres[:, None, :] + rng.uniform(-0.03, 0.03, (40, 25, 3))).reshape(-1, 3)
+    task = Stage1Task(config, frames=[_on_axis_frame(xyz)], teacher=_ConstantTeacher())
+    for seed in range(5):
+        batch = task.make_batch([0], np.random.default_rng(seed))
+        (frame,) = batch.frames
+        anchors = frame.anchors.numpy()
+        view_a = batch.points[frame.offset_a:frame.offset_a + frame.num_points, :3].numpy()
+        view_b = batch.points[frame.offset_b:frame.offset_b + frame.num_points, :3].numpy()
+        cells_a = {tuple(c) for c in np.floor(view_a[anchors] / 0.1).astype(int)}
+        cells_b = {tuple(c) for c in np.floor(view_b[anchors] / 0.1).astype(int)}
+        # Before: 512 anchors among 1000 points, 13 per voxel on average.
+        assert 10 <= len(anchors) <= 40 and len(cells_a) == len(anchors) == len(cells_b)
+
+
+def test_lifting_uses_the_configured_visibility_depth_range():
+    depths = np.array([0.3, 5.0, 15.0, 119.0, 121.0, 150.0])
+    frame = _on_axis_frame(np.c_[np.zeros(6), np.zeros(6), depths])  # all on the optical axis
+    config = tiny_config()
+    assert (config.teacher.min_depth, config.teacher.max_depth) == (0.5, 120.0)  # the paper's
+    lifted = Stage1Task(config, frames=[frame], teacher=_ConstantTeacher()).lift(frame)
+    assert lifted.index.tolist() == [1, 2, 3]
+    near = tiny_config(**{"teacher.max_depth": 10.0})
+    assert Stage1Task(near, frames=[frame], teacher=_ConstantTeacher()).lift(frame).index.tolist() == [1]
+    far = tiny_config(**{"teacher.min_depth": 6.0, "teacher.max_depth": 200.0})
+    assert Stage1Task(far, frames=[frame], teacher=_ConstantTeacher()).lift(frame).index.tolist() == [2, 3, 4, 5]
+    from cvsd_model.config import ConfigError
+
+    with pytest.raises(ConfigError, match="min_depth < max_depth"):
+        tiny_config(**{"teacher.min_depth": 130.0})

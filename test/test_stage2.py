@@ -230,3 +230,98 @@ def test_relocalization_recipe_rotates_the_query_and_keeps_the_ground_truth_cons
         assert np.allclose(s[:, :3] @ T_new[:3, :3].T + T_new[:3, 3], t[:, :3], atol=1e-3)  # GT still aligns
         yaws.append(math.degrees(math.atan2(T_new[1, 0], T_new[0, 0])))
     assert max(np.abs(yaws)) > 90  # headings over the whole circle
+
+
+# ------------------------------------------------------------------ defaults that reproduce the paper
+def _random_pairs(count=1, points=600):
+    return [PairSample(np.random.default_rng(2 * k).normal(size=(points, 4)).astype(np.float32) * 5,
+                       np.random.default_rng(2 * k + 1).normal(size=(points, 4)).astype(np.float32) * 5, np.eye(4))
+            for k in range(count)]
+
+
+def test_stage2_needs_an_explicit_init(tmp_path, capsys):
+    from cvsd_model.cli.train import main
+    from cvsd_model.config import ConfigError
+
+    with pytest.raises(ConfigError, match="--init CKPT.*init: scratch"):
+        load_train_config(STAGE2)
+    # The CLI: status 2 and one line naming both ways out; nothing was trained.
+    assert main(["stage2", "--config", str(STAGE2), "--output", str(tmp_path / "run"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "--init CKPT" in err and "init: scratch" in err and "ablation" in err
+    assert not (tmp_path / "run" / "checkpoints").exists()
+    assert load_train_config(STAGE2, init="scratch").init == "scratch"
+    assert load_train_config(STAGE2, init="runs/stage1/checkpoints/step_0100000").init.endswith("0100000")
+
+
+def test_stage2_checkpoint_records_its_init(tmp_path):
+    import hashlib
+
+    from cvsd_model.checkpoint import read_checkpoint_info
+
+    pairs = _random_pairs()
+    overrides = {"steps": 1, "checkpoint_every": 1, "augment.dropout_p": 0.0}
+    scratch = small_config(init="scratch", **overrides)
+    Trainer(scratch, Stage2Task(scratch, pairs=pairs), tmp_path / "scratch", progress=False).fit()
+    meta = read_checkpoint_info(tmp_path / "scratch" / "checkpoints" / "step_0000001").metadata
+    assert meta["init"] == {"kind": "scratch", "ablation": "stage2_only"}
+    assert "Stage-2-only ablation" in meta["notes"]
+    # From a Stage-1 checkpoint: its path and the SHA-256 of its weights, computed here.
+    save_checkpoint(CvsdNetwork(scratch.network_config()), tmp_path / "s1", stage="stage1", steps=10)
+    digest = hashlib.sha256((tmp_path / "s1" / "model.safetensors").read_bytes()).hexdigest()
+    tuned = small_config(init=str(tmp_path / "s1"), **{**overrides, "network": {}})
+    Trainer(tuned, Stage2Task(tuned, pairs=pairs), tmp_path / "tuned", progress=False).fit()
+    meta = read_checkpoint_info(tmp_path / "tuned" / "checkpoints" / "step_0000001").metadata
+    assert meta["init"] == {"kind": "checkpoint", "path": str((tmp_path / "s1").resolve()), "sha256": digest,
+                            "stage": "stage1", "steps": 10}
+    assert str((tmp_path / "s1").resolve()) in meta["notes"]
+
+
+def test_point_dropout_acts_on_the_budgeted_scan():
+    # A 20k-point scan and a 2k budget: dropout used to run first, so the budget always cut to 2k.
+    budget = 2000
+    pairs = _random_pairs(points=20_000)
+    never = Stage2Task(small_config(**{"data.max_points": budget, "augment.dropout_p": 0.0}), pairs=pairs)
+    always = Stage2Task(small_config(**{"data.max_points": budget, "augment.dropout_p": 1.0,
+                                        "augment.dropout_min_points": 500}), pairs=pairs)
+    counts = []
+    for seed in range(20):
+        source, target, _ = never.prepare(pairs[0], np.random.default_rng(seed))
+        assert len(source) == len(target) == budget
+        source, target, _ = always.prepare(pairs[0], np.random.default_rng(seed))
+        counts += [len(source), len(target)]
+    # rho ~ U[0.25, 1] of the 2k the model sees: max(500, floor(rho 2000)) in [500, 2000], mean 1250.
+    assert min(counts) >= 500 and max(counts) <= budget
+    assert sum(c < 0.9 * budget for c in counts) >= 25 and 1000 < np.mean(counts) < 1500, counts
+
+
+def test_default_stage2_data_holds_no_evaluation_sequence():
+    from cvsd_model.datasets.nuscenes_splits import official_split
+    from cvsd_model.datasets.pairs import KITTI_TEST_SEQUENCES, NUSCENES_TEST_SPLIT
+
+    config = load_train_config(STAGE2, init="scratch")
+    names = {source["name"]: source for source in config.data.sources}
+    assert set(names) == {"kitti", "nuscenes"}
+    assert names["kitti"]["sequences"] == [f"{s:02d}" for s in range(8)]  # paper: 00-07
+    assert not set(names["kitti"]["sequences"]) & set(KITTI_TEST_SEQUENCES)
+    assert not set(official_split(names["nuscenes"]["split"])) & set(official_split(NUSCENES_TEST_SPLIT))
+
+
+def test_stage2_clips_the_gradient_norm_at_its_configured_value(tmp_path, monkeypatch):
+    # The default is the measured one (config/train/stage2.yaml's comment); its effect: AdamW
+    # sees a global gradient norm of at most grad_clip, and the unclipped step exceeds it.
+    assert load_train_config(STAGE2, init="scratch").grad_clip == 12.0
+    seen = []
+    step = torch.optim.AdamW.step
+
+    def recording(self, *args, **kwargs):
+        grads = [p.grad for group in self.param_groups for p in group["params"] if p.grad is not None]
+        seen.append(float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))))
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", recording)
+    for clip in (0.0, 0.05):
+        config = small_config(steps=1, checkpoint_every=1, grad_clip=clip, **{"augment.dropout_p": 0.0})
+        Trainer(config, Stage2Task(config, pairs=_random_pairs()), tmp_path / f"clip{clip}", progress=False).fit()
+    unclipped, clipped = seen
+    assert unclipped > 0.05 and clipped == pytest.approx(0.05, rel=1e-3)

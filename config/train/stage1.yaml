@@ -21,11 +21,19 @@ scheduler:
   min_lr_ratio: 0.0              # cosine decays to lr * this
 network: {}                      # PTv3 / head overrides (cvsd_model.network.NetworkConfig); {} = the paper's
 data:
-  sources:                       # frame datasets (cvsd_model.datasets registry) and their arguments
-    - {name: kitti_odometry, root: data/kitti/odometry/dataset, sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10"]}
+  # Frame datasets (cvsd_model.datasets registry) and their arguments. Training data only: the
+  # paper evaluates on KITTI 08-10 and nuScenes val (Appendix A, "Evaluation protocols"; its
+  # Stage 2 trains on KITTI 00-07 and nuScenes train), so Stage 1 takes the same 00-07 and
+  # train split: a distilled student that has seen the test scans would leak into every result.
+  # kitti_odometry attaches both colour cameras (image_2 and, where present, image_3).
+  sources:
+    - {name: kitti_odometry, root: data/kitti/odometry/dataset, sequences: ["00", "01", "02", "03", "04", "05", "06", "07"]}
     - {name: nuscenes, dataroot: data/nuscenes, version: v1.0-trainval, split: train}
   max_points: 0                  # point budget per frame, 0 = all (paper silent)
   max_range: 0.0                 # metres, 0 = no crop
+  num_workers: 4                 # DataLoader processes reading, decoding and augmenting frames ahead of
+                                 # the step (the teacher stays in the main process); 0 = in the loop
+  prefetch_factor: 2             # batches each worker keeps ready
 augment:
   max_rotation_deg: 15.0         # rotation about a random axis, angle ~ U[-15, 15] deg
   max_translation: 2.0           # t ~ U[-2, 2]^3 m
@@ -37,6 +45,8 @@ teacher:
   device: auto
   cache_dir: ""                  # on-disk cache of teacher maps; "" disables
   cache_dtype: float16
+  min_depth: 0.5                 # m, a point is lifted from a camera only at depths in [min, max]
+  max_depth: 120.0               # (paper, Appendix A: z_min 0.5, z_max 120)
 loss:
   w_distill: 1.0
   w_sph: 0.3
@@ -45,4 +55,11 @@ loss:
   lambda_mse: 0.1
   margin: 0.2                    # rad
   temperature: 0.07
-  num_anchors: 2048              # M_rv
+  num_anchors: 2048              # M_rv, at most one per voxel of either view
+  # What each term's mean weighs equally: voxel | point. The paper writes means over points and
+  # is silent on what a point is; PTv3's own pipeline (Pointcept GridSample) keeps one random
+  # point per voxel in training, and the student gives all points of a voxel one descriptor, so
+  # `voxel` (every voxel the same weight, shared by its points) is that pipeline's expectation.
+  # It also keeps near-range voxels, which hold most of a scan's points (density ~ 1 / r^2), from
+  # dominating the distillation; `point` is the plain mean over points.
+  average: voxel

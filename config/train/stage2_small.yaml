@@ -7,6 +7,9 @@ device: cpu
 precision: float32
 log_every: 10
 checkpoint_every: 500
+# From scratch, said out loud (no DINOv2 weights here, so no Stage 1): the learning rates below
+# assume it. --init CKPT (a Stage-1 checkpoint of this network) overrides it.
+init: scratch
 trunk_lr_scale: 1.0
 optimizer:
   lr: 1.0e-3
@@ -33,3 +36,4 @@ matching:
 data:
   max_points: 30000
   max_range: 60.0
+  num_workers: 0                 # CPU tests and the 2-core runs: workers would take the cores the step uses

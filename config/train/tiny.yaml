@@ -24,6 +24,7 @@ network:
   confidence_hidden_dim: 16
 data:
   max_points: 6000
+  num_workers: 0                 # tests: batches built in the loop (test_train_data.py runs workers)
 teacher:
   image_size: [112, 224]
   random_init: {hidden_size: 64, num_hidden_layers: 2, num_attention_heads: 2, patch_size: 14, image_size: 224}

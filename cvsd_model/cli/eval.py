@@ -40,11 +40,13 @@ def _csv(text: str | None) -> list[str] | None:
 
 
 def _pairs_parser() -> argparse.ArgumentParser:
+    from cvsd_model.datasets.pairs import KITTI_TEST_SEQUENCES, NUSCENES_TEST_SPLIT
+
     parser = argparse.ArgumentParser(prog="cvsd-eval pairs", description="build a pair list")
     sub = parser.add_subparsers(dest="dataset", required=True)
     kitti = sub.add_parser("kitti", help="KITTI odometry, FCGF rule (08-10: 555 pairs)")
     kitti.add_argument("--poses", required=True, help="folder of NN.txt poses (or poses/NN.txt)")
-    kitti.add_argument("--sequences", default="08,09,10")
+    kitti.add_argument("--sequences", default=",".join(KITTI_TEST_SEQUENCES))
     kitti.add_argument("--calib", help="odometry dataset root with sequences/NN/calib.txt "
                                        "(default: the built-in Tr of 00-10)")
     kitti.add_argument("--scans", help="only frames whose scan exists under this root")
@@ -53,7 +55,7 @@ def _pairs_parser() -> argparse.ArgumentParser:
     nus = sub.add_parser("nuscenes", help="nuScenes key-frame pairs 1-5 m apart")
     nus.add_argument("--dataroot", required=True)
     nus.add_argument("--version", default="v1.0-trainval")
-    nus.add_argument("--split", default="val")
+    nus.add_argument("--split", default=NUSCENES_TEST_SPLIT)
     nus.add_argument("--split-file", help="JSON {split: [scene names]}")
     nus.add_argument("--max-pairs", type=int, default=500)
     nus.add_argument("--seed", type=int, default=0)
@@ -152,7 +154,8 @@ def _run_parser() -> argparse.ArgumentParser:
 
 
 def _records_for(args: argparse.Namespace):
-    from cvsd_model.datasets.pairs import kitti_pairs, nuscenes_pairs, read_pair_list
+    from cvsd_model.datasets.pairs import (KITTI_TEST_SEQUENCES, NUSCENES_TEST_SPLIT, kitti_pairs,
+                                           nuscenes_pairs, read_pair_list)
 
     if args.pairs:
         return read_pair_list(args.pairs, allow_absolute=True)
@@ -161,9 +164,9 @@ def _records_for(args: argparse.Namespace):
         return read_pair_list(bench, allow_absolute=True)
     poses = args.poses or str(Path(args.root) / "poses")
     if bench == "kitti":
-        return kitti_pairs(poses, ["08", "09", "10"])
+        return kitti_pairs(poses, list(KITTI_TEST_SEQUENCES))
     if bench == "nuscenes":
-        return nuscenes_pairs(args.root, split="val", max_pairs=500, seed=0)
+        return nuscenes_pairs(args.root, split=NUSCENES_TEST_SPLIT, max_pairs=500, seed=0)
     if bench == "helipr":
         from cvsd_model.datasets.helipr import helipr_pairs
 

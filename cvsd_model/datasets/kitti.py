@@ -8,6 +8,12 @@ a few millimetres, not zero). A CameraView wants intrinsics and a rigid LiDAR-to
 transform, so ``split_projection`` factors P_i into K = P_i[:, :3] and the translation
 [I | K^-1 P_i[:, 3]], which is composed with the LiDAR-to-rectified-cam0 transform. The product
 reproduces the official projection ``uv ~ P_i @ T_rect0_velo @ p`` exactly.
+
+Cameras: by default a frame carries both colour cameras, ``image_2`` (left) and, where its
+image exists, ``image_3`` (right), each with its own P_i; without image_3 (a download of
+image_2 only) frames carry image_2 alone. Stage 1 averages the teacher's features over every
+camera that sees a point (paper, Eq. 2), and the right camera sees points the left one does
+not (and the same points from 0.54 m to the side).
 """
 from __future__ import annotations
 
@@ -29,6 +35,7 @@ from cvsd_model.datasets import (
 )
 
 __all__ = [
+    "COLOUR_CAMERAS",
     "KittiOdometryFrames",
     "KittiObjectFrames",
     "read_calib_file",
@@ -40,6 +47,8 @@ __all__ = [
 KITTI_SENSOR = "kitti/velodyne"
 
 _CAMERA_FOLDER = re.compile(r"image_([0-3])")
+#: The cameras a frame attaches by default: the first is required, the others where present.
+COLOUR_CAMERAS = ("image_2", "image_3")
 
 
 def read_calib_file(path: Path) -> dict[str, np.ndarray]:
@@ -109,6 +118,21 @@ def _stems(folder: Path, suffix: str) -> set[str]:
     return {p.name[: -len(suffix)] for p in folder.iterdir() if p.name.endswith(suffix)}
 
 
+def _camera_folders(cameras: str | Sequence[str]) -> tuple[str, ...]:
+    """The requested image folders, validated: at least one, each once, image_0 .. image_3."""
+    folders = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+    if not folders or len(set(folders)) != len(folders):
+        raise ValueError(f"cameras must name at least one image folder, each once: {list(folders)}")
+    for folder in folders:
+        _camera_index(folder)
+    return folders
+
+
+def _optional_images(folder: Path, cameras: Sequence[str]) -> dict[str, set[str]]:
+    """Frame stems with a .png in each camera folder that exists (absent folders: no entry)."""
+    return {camera: _stems(folder / camera, ".png") for camera in cameras if (folder / camera).is_dir()}
+
+
 @register_dataset("kitti_odometry")
 class KittiOdometryFrames(FrameDataset):
     """KITTI odometry frames: ``root/sequences/<seq>/{velodyne/NNNNNN.bin, <camera>/NNNNNN.png,
@@ -121,19 +145,22 @@ class KittiOdometryFrames(FrameDataset):
     Args:
         root: the odometry ``dataset`` folder (holding ``sequences/``) or one sequence folder.
         sequences: sequence names under ``root/sequences``; None: every folder there.
-        camera: image folder, ``image_2`` (left colour, default) .. ``image_3``; ``image_0`` and
-            ``image_1`` are grayscale and are returned as RGB with equal channels.
+        cameras: image folders to attach, in this order: the first is required (frames
+            without its image are not listed), the others are attached to the frames that have
+            their image. Default ``("image_2", "image_3")``: both colour cameras, image_3 where
+            present. ``image_0`` and ``image_1`` are grayscale and are returned as RGB with
+            equal channels.
         budget, seed: the point budget and the seed of its per-item generator.
     """
 
     def __init__(self, root: str | Path, sequences: str | Sequence[str] | None = None,
-                 camera: str = "image_2", budget: PointBudget | None = None,
+                 cameras: str | Sequence[str] = COLOUR_CAMERAS, budget: PointBudget | None = None,
                  seed: int = 0) -> None:
         super().__init__(budget, seed)
         root = require_dir(Path(root), "KITTI odometry folder")
         self.root = root
-        self.camera = camera
-        index = _camera_index(camera)
+        self.camera_folders = _camera_folders(cameras)
+        primary, optional = self.camera_folders[0], self.camera_folders[1:]
         if (root / "calib.txt").is_file():
             if sequences is not None:
                 raise ValueError(f"{root} is a single sequence folder (has calib.txt): "
@@ -149,31 +176,35 @@ class KittiOdometryFrames(FrameDataset):
                 raise FileNotFoundError(f"{base}: no sequence folder")
             folders = {name: base / name for name in names}
 
-        # One calibration per sequence: every frame of a sequence shares it.
-        self._calib: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        self._items: list[tuple[str, Path, Path]] = []
+        # One calibration per sequence and camera: every frame of a sequence shares it.
+        self._calib: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+        self._items: list[tuple[str, Path, tuple[str, ...]]] = []
         for seq, folder in folders.items():
             require_dir(folder, "KITTI odometry sequence folder")
+            velodyne = require_dir(folder / "velodyne", "KITTI velodyne folder")
+            images = require_dir(folder / primary, f"KITTI {primary} folder")
+            present = {primary: _stems(images, ".png"), **_optional_images(folder, optional)}
             calib_path = folder / "calib.txt"
             rows = read_calib_file(calib_path)
-            P = _matrix(rows, f"P{index}", (3, 4), calib_path)
             T_rect0_velo = to_homogeneous(_matrix(rows, "Tr", (3, 4), calib_path))
-            K, T_cam_rect0 = split_projection(P)
-            self._calib[seq] = (K, T_cam_rect0 @ T_rect0_velo)
-            velodyne = require_dir(folder / "velodyne", "KITTI velodyne folder")
-            images = require_dir(folder / camera, f"KITTI {camera} folder")
-            for stem in sorted(_stems(velodyne, ".bin") & _stems(images, ".png")):
-                self._items.append((seq, velodyne / f"{stem}.bin", images / f"{stem}.png"))
+            for camera in present:
+                P = _matrix(rows, f"P{_camera_index(camera)}", (3, 4), calib_path)
+                K, T_cam_rect0 = split_projection(P)
+                self._calib[seq, camera] = (K, T_cam_rect0 @ T_rect0_velo)
+            for stem in sorted(_stems(velodyne, ".bin") & present[primary]):
+                attached = tuple(c for c in self.camera_folders if stem in present.get(c, ()))
+                self._items.append((seq, velodyne / f"{stem}.bin", attached))
                 self.names.append(f"{seq}/{stem}")
         if not self._items:
             raise FileNotFoundError(f"{root}: no frame has both velodyne/NNNNNN.bin and "
-                                    f"{camera}/NNNNNN.png (sequences: {', '.join(folders)})")
+                                    f"{primary}/NNNNNN.png (sequences: {', '.join(folders)})")
 
     def cameras(self, index: int) -> list[CameraSource]:
-        """The camera of frame `index` (its sequence's calibration, no image read)."""
-        seq, _, image_path = self._items[self._check_index(index)]
-        K, T_cam_lidar = self._calib[seq]
-        return [CameraSource(self.camera, image_path, K, T_cam_lidar)]
+        """The cameras of frame `index` (its sequence's calibration, no image read)."""
+        seq, scan, attached = self._items[self._check_index(index)]
+        folder = scan.parent.parent
+        return [CameraSource(camera, folder / camera / f"{scan.stem}.png", *self._calib[seq, camera])
+                for camera in attached]
 
     def _load(self, index: int) -> LidarCameraFrame:
         views = tuple(camera.view() for camera in self.cameras(index))
@@ -193,40 +224,48 @@ class KittiObjectFrames(FrameDataset):
     Args:
         root: the object benchmark folder (holding ``training/``, ``testing/``) or a split folder.
         split: ``training`` or ``testing`` (any folder name under root).
-        camera: ``image_2`` (default) or ``image_3`` (needs that download).
+        cameras: image folders as for KittiOdometryFrames: the first required, the others where
+            present; default ``("image_2", "image_3")`` (image_3 needs that download).
         budget, seed: the point budget and the seed of its per-item generator.
     """
 
-    def __init__(self, root: str | Path, split: str = "training", camera: str = "image_2",
-                 budget: PointBudget | None = None, seed: int = 0) -> None:
+    def __init__(self, root: str | Path, split: str = "training",
+                 cameras: str | Sequence[str] = COLOUR_CAMERAS, budget: PointBudget | None = None,
+                 seed: int = 0) -> None:
         super().__init__(budget, seed)
         root = require_dir(Path(root), "KITTI object folder")
         folder = root / split
         if not folder.is_dir() and (root / "velodyne").is_dir() and (root / "calib").is_dir():
             folder = root
         self.folder = require_dir(folder, f"KITTI object {split} folder")
-        self.camera = camera
-        self._projection_key = f"P{_camera_index(camera)}"
+        self.camera_folders = _camera_folders(cameras)
+        primary = self.camera_folders[0]
         velodyne = require_dir(folder / "velodyne", "KITTI velodyne folder")
-        images = require_dir(folder / camera, f"KITTI {camera} folder")
+        images = require_dir(folder / primary, f"KITTI {primary} folder")
         calib = require_dir(folder / "calib", "KITTI calib folder")
-        stems = _stems(velodyne, ".bin") & _stems(images, ".png") & _stems(calib, ".txt")
+        self._present = {primary: _stems(images, ".png"),
+                         **_optional_images(folder, self.camera_folders[1:])}
+        stems = _stems(velodyne, ".bin") & self._present[primary] & _stems(calib, ".txt")
         self.names = sorted(stems)
         if not self.names:
             raise FileNotFoundError(f"{folder}: no frame has velodyne/NNNNNN.bin, "
-                                    f"{camera}/NNNNNN.png and calib/NNNNNN.txt")
+                                    f"{primary}/NNNNNN.png and calib/NNNNNN.txt")
 
     def cameras(self, index: int) -> list[CameraSource]:
-        """The camera of frame `index`, calibrated from its calib file (no image read)."""
+        """The cameras of frame `index`, calibrated from its calib file (no image read)."""
         name = self.names[self._check_index(index)]
         path = self.folder / "calib" / f"{name}.txt"
         rows = read_calib_file(path)
-        P = _matrix(rows, self._projection_key, (3, 4), path)
         R0 = to_homogeneous(_matrix(rows, "R0_rect", (3, 3), path))
         T_cam0_velo = to_homogeneous(_matrix(rows, "Tr_velo_to_cam", (3, 4), path))
-        K, T_cam_rect0 = split_projection(P)
-        image_path = self.folder / self.camera / f"{name}.png"
-        return [CameraSource(self.camera, image_path, K, T_cam_rect0 @ R0 @ T_cam0_velo)]
+        sources = []
+        for camera in self.camera_folders:
+            if name not in self._present.get(camera, ()):
+                continue
+            K, T_cam_rect0 = split_projection(_matrix(rows, f"P{_camera_index(camera)}", (3, 4), path))
+            sources.append(CameraSource(camera, self.folder / camera / f"{name}.png", K,
+                                        T_cam_rect0 @ R0 @ T_cam0_velo))
+        return sources
 
     def _load(self, index: int) -> LidarCameraFrame:
         name = self.names[index]

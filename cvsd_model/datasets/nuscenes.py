@@ -20,11 +20,11 @@ each sensor's ego pose is taken at its own timestamp:
 K is the camera's ``camera_intrinsic``. Transforms are composed once at construction (a few
 float matrices per frame), so the tables themselves are not kept in memory.
 
-Splits: nuScenes' official train/val split is a list of scene names in the devkit's
-``nuscenes/utils/splits.py``; it is not copied here. ``split`` takes an explicit list of scene
-names, or a split name looked up in ``split_file`` (JSON: ``{"train": ["scene-0001", ...],
-"val": [...]}``) or, when no file is given and the devkit happens to be installed, in its
-``create_splits_scenes()``.
+Splits: ``split`` takes an explicit list of scene names, or a split name looked up in
+``split_file`` (JSON: ``{"train": ["scene-0001", ...], "val": [...]}``) or, when no file is
+given, among the official splits (train, val, test, mini_train, mini_val, ...) that ship with
+this package (cvsd_model.datasets.nuscenes_splits: the devkit's lists as data, so no devkit is
+needed).
 """
 from __future__ import annotations
 
@@ -44,6 +44,7 @@ from cvsd_model.datasets import (
     require_dir,
     require_file,
 )
+from cvsd_model.datasets.nuscenes_splits import official_split
 
 __all__ = [
     "NuScenesFrames",
@@ -113,15 +114,7 @@ def _named_split(name: str, split_file: Path | None) -> list[str]:
             known = ", ".join(splits) if isinstance(splits, dict) else "none"
             raise ValueError(f"{path}: no split {name!r} (has {known})")
         return [str(scene) for scene in splits[name]]
-    try:
-        from nuscenes.utils.splits import create_splits_scenes
-    except ImportError:
-        raise ValueError(f"split {name!r} needs split_file (JSON {{split: [scene names]}}) or "
-                         "the nuscenes-devkit installed; or pass the scene names") from None
-    splits = create_splits_scenes()
-    if name not in splits:
-        raise ValueError(f"nuscenes-devkit has no split {name!r} (has {', '.join(splits)})")
-    return list(splits[name])
+    return list(official_split(name))
 
 
 def _select_scenes(scene_names: set[str], split: str | Sequence[str] | None,
@@ -155,7 +148,8 @@ class NuScenesFrames(FrameDataset):
         dataroot: folder holding ``<version>/`` and the ``samples/`` blobs.
         version: table folder name, e.g. ``v1.0-trainval``, ``v1.0-mini``, ``v1.0-test``.
         split: None (every scene of the version), a split name (``"train"``, ``"val"``, ...,
-            looked up in `split_file` or the installed devkit) or a list of scene names.
+            looked up in `split_file` or the official splits shipped with the package) or a list
+            of scene names.
         split_file: JSON ``{split name: [scene names]}`` for named splits.
         cameras: camera channels to attach, in this order (default: the six CAM_* channels).
         check_files: list only samples whose LiDAR file exists and attach only cameras whose

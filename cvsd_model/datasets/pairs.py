@@ -58,6 +58,8 @@ __all__ = [
     "kitti_relative_pose",
     "fcgf_pair_indices",
     "kitti_pairs",
+    "KITTI_TEST_SEQUENCES",
+    "NUSCENES_TEST_SPLIT",
     "KITTI_ODOMETRY_TR",
     "FCGF_EXCLUDED_PAIRS",
     "nuscenes_pairs",
@@ -400,6 +402,11 @@ KITTI_ODOMETRY_TR: dict[str, tuple[float, ...]] = {
     **{f"{s:02d}": _TR_2011_09_30 for s in range(4, 11)},
 }
 
+#: The paper's evaluation data (Appendix A, "Evaluation protocols"): KITTI odometry 08-10 (the
+#: 555 FCGF-rule pairs) and nuScenes val. No training stage may hold any of it.
+KITTI_TEST_SEQUENCES: tuple[str, ...] = ("08", "09", "10")
+NUSCENES_TEST_SPLIT = "val"
+
 #: (sequence, source frame, target frame) pairs the FCGF test protocol drops after the rule.
 FCGF_EXCLUDED_PAIRS: tuple[tuple[str, int, int], ...] = (("08", 15, 58),)
 
@@ -693,7 +700,8 @@ def nuscenes_pairs(dataroot: str | Path, version: str = "v1.0-trainval",
         version: the table folder (``v1.0-trainval``, ``v1.0-mini``, ...).
         split, split_file: the scenes, as NuScenesFrames takes them: None (all scenes of the
             version), a split name (``train``, ``val``; looked up in `split_file` JSON
-            {name: [scene names]} or the installed nuscenes-devkit) or a list of scene names.
+            {name: [scene names]} or the official splits shipped with the package) or a list
+            of scene names.
         min_gap_m, max_gap_m: inclusive bounds on the distance between the two frames' ego
             positions (ego_pose translation at each sweep's own timestamp, metres, 3-D).
         max_pairs, seed: keep at most `max_pairs` pairs, drawn uniformly without replacement

@@ -16,6 +16,17 @@ had (no network, as on our CI), `random_init` builds a randomly initialised mode
 `Dinov2Config` of the given keys instead: the same code path and interface, for tests and
 pipeline checks only (its features mean nothing; runs are labelled with it).
 
+One image per forward: a map is then a function of its image alone (a batched forward may
+round differently with other images beside it), so a cached map equals a recomputed one bit for
+bit, whichever images were computed together.
+
+Cache: `cache_dir` keeps every map as DIR/<teacher fingerprint>/<image sha256>.safetensors
+(tensor "features", (C, h, w) in cache_dtype) beside DIR/<fingerprint>/teacher.json (which
+teacher, input size, dtype, map shape), safetensors + JSON, never pickle; each file is written
+to a temporary file and renamed, so an interrupted writer leaves no half entry. DataLoader
+workers read it without the model (`cached`); a teacher pickled into a worker process leaves
+its model behind, so the DINOv2 forward only ever runs in the process that built it.
+
 Resize: torch's antialiased bilinear resize (align_corners=False), which maps pixel areas, so
 normalised image coordinates are kept (cvsd_model.teacher.lifting relies on this). DINOv2's
 Hugging Face processor resizes the short side and centre-crops instead; the paper resizes to
@@ -35,7 +46,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 #: DINOv2's image normalisation (ImageNet statistics).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -72,12 +83,14 @@ class TeacherConfig:
 
 
 def _weights_checksum(model: torch.nn.Module) -> str:
-    """Cheap fingerprint of the weights (per-tensor sum and sum of squares in float64)."""
+    """sha256 of every weight's bytes (names included): the same on any device and thread count.
+    (A float sum was not: its reduction order follows torch's thread count, so a cache filled
+    under torchrun, 1 thread per rank, had another fingerprint than the training reading it.)"""
     digest = hashlib.sha256()
     for name, tensor in model.state_dict().items():
-        t = tensor.detach().double()
-        digest.update(name.encode())
-        digest.update(np.array([t.sum().item(), (t * t).sum().item()]).tobytes())
+        t = tensor.detach().cpu().contiguous().reshape(-1)
+        digest.update(f"{name}:{t.dtype}:{tuple(tensor.shape)}".encode())
+        digest.update(t.view(torch.uint8).numpy())
     return digest.hexdigest()
 
 
@@ -128,10 +141,23 @@ class DinoV2Teacher:
         self.fingerprint = hashlib.sha256(json.dumps({
             "model": self.label, "config": json.loads(model_config.to_json_string()),
             "weights": _weights_checksum(self.model), "image_size": list(config.image_size),
-            "dtype": config.cache_dtype,
+            "dtype": config.cache_dtype, "forward": "one image",
         }, sort_keys=True).encode()).hexdigest()[:32]
-        self.cache = FeatureCache(Path(config.cache_dir), self.fingerprint) if config.cache_dir else None
+        self.cache = None
+        if config.cache_dir:
+            self.cache = FeatureCache(Path(config.cache_dir), self.fingerprint)
+            self.cache.describe({"teacher": self.label, "fingerprint": self.fingerprint,
+                                 "model_config": json.loads(model_config.to_json_string()),
+                                 "image_size": list(config.image_size), "dtype": config.cache_dtype,
+                                 "feature_shape": [self.feature_dim, *self.feature_size]})
         self._store_dtype = getattr(torch, config.cache_dtype)
+        self.forwards = 0  # images run through the model by this process (not the cache's hits)
+
+    def __getstate__(self) -> dict:
+        # Pickled into a DataLoader worker (spawn / forkserver): everything but the model.
+        state = dict(self.__dict__)
+        state["model"] = None
+        return state
 
     def preprocess(self, images: Sequence[np.ndarray]) -> torch.Tensor:
         """uint8 (H, W, 3) RGB images -> (V, 3, 448, 896) normalised float32 pixels."""
@@ -148,14 +174,29 @@ class DinoV2Teacher:
 
     @torch.no_grad()
     def _run(self, images: Sequence[np.ndarray]) -> torch.Tensor:
-        pixel_values = self.preprocess(images)
-        tokens = self.model(pixel_values=pixel_values).last_hidden_state
-        patches = tokens[:, self.num_prefix_tokens:]
-        h, w = self.feature_size
-        if patches.shape[1] != h * w:
-            raise TeacherError(f"DINOv2 returned {patches.shape[1]} patch tokens, expected {h} x {w}")
-        maps = patches.reshape(patches.shape[0], h, w, self.feature_dim).permute(0, 3, 1, 2)
-        return maps.to(self._store_dtype).float().cpu()
+        """(V, C, h, w) maps rounded to cache_dtype, one forward per image (module docstring)."""
+        if self.model is None:
+            raise TeacherError("the DINOv2 forward runs in the process that loaded the teacher, not in a "
+                               "DataLoader worker (workers read cached maps only)")
+        out = []
+        for image in images:
+            tokens = self.model(pixel_values=self.preprocess([image])).last_hidden_state
+            self.forwards += 1
+            patches = tokens[:, self.num_prefix_tokens:]
+            h, w = self.feature_size
+            if patches.shape[1] != h * w:
+                raise TeacherError(f"DINOv2 returned {patches.shape[1]} patch tokens, expected {h} x {w}")
+            maps = patches.reshape(1, h, w, self.feature_dim).permute(0, 3, 1, 2)
+            out.append(maps.to(self._store_dtype).float().cpu())
+        return torch.cat(out)
+
+    def cached(self, images: Sequence[np.ndarray]) -> list[torch.Tensor | None]:
+        """The cached (C, h, w) float32 map of each image, None where there is none (or no
+        cache): what a DataLoader worker can have without running the model."""
+        if self.cache is None:
+            return [None] * len(images)
+        maps = [self.cache.get(self.cache.key(image)) for image in images]
+        return [m.float() if m is not None else None for m in maps]
 
     def __call__(self, images: Sequence[np.ndarray]) -> torch.Tensor:
         """(V, C, h, w) float32 feature maps, one per image (cached when a cache is set)."""
@@ -178,7 +219,8 @@ class FeatureCache:
 
     Keyed by the image's content (pixels and shape, not its path) and by the teacher
     (weights, config, input size, storage dtype), so a changed image or teacher never hits a
-    stale entry. Files are written atomically; an unreadable one is recomputed.
+    stale entry. Files are written atomically (a temporary file, flushed to disk, then renamed:
+    a present entry is a complete one); an unreadable one is recomputed.
     """
 
     directory: Path
@@ -197,6 +239,9 @@ class FeatureCache:
         digest.update(array.tobytes())
         return digest.hexdigest()
 
+    def has(self, key: str) -> bool:
+        return (self.folder / f"{key}.safetensors").is_file()
+
     def get(self, key: str) -> torch.Tensor | None:
         path = self.folder / f"{key}.safetensors"
         if not path.is_file():
@@ -211,10 +256,20 @@ class FeatureCache:
         return tensor
 
     def put(self, key: str, features: torch.Tensor) -> None:
-        with tempfile.NamedTemporaryFile(dir=self.folder, suffix=".tmp", delete=False) as handle:
-            tmp = Path(handle.name)
+        self._write(f"{key}.safetensors", save({"features": features.contiguous()}, metadata={"key": key}))
+
+    def describe(self, info: dict) -> None:
+        """Write teacher.json (what made this folder's maps) unless it is there."""
+        if not (self.folder / "teacher.json").is_file():
+            self._write("teacher.json", (json.dumps(info, indent=1, sort_keys=True) + "\n").encode())
+
+    def _write(self, name: str, payload: bytes) -> None:
+        fd, tmp = tempfile.mkstemp(dir=self.folder, suffix=".tmp")
         try:
-            save_file({"features": features.contiguous()}, str(tmp))
-            os.replace(tmp, self.folder / f"{key}.safetensors")
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(payload)
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(tmp, self.folder / name)
         finally:
-            tmp.unlink(missing_ok=True)
+            Path(tmp).unlink(missing_ok=True)

@@ -31,7 +31,8 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-#: The paper's visibility depth range in metres (Appendix A).
+#: The paper's visibility depth range in metres (Appendix A): the defaults of the functions
+#: below; Stage 1 passes its config's teacher.min_depth / max_depth (config/train/stage1.yaml).
 Z_MIN = 0.5
 Z_MAX = 120.0
 

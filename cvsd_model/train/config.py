@@ -39,6 +39,8 @@ class DataConfig:
     sources: list
     max_points: int
     max_range: float
+    num_workers: int        # DataLoader worker processes building batches ahead (0: in the loop)
+    prefetch_factor: int    # batches each worker keeps ready
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,8 @@ class TeacherSection:
     device: str
     cache_dir: str
     cache_dtype: str
+    min_depth: float             # m, visibility depth range of the lifting (paper: 0.5 .. 120)
+    max_depth: float
 
     def build(self, default_device: str) -> TeacherConfig:
         device = default_device if self.device == "auto" else self.device
@@ -74,6 +78,7 @@ class LossSection:
     margin: float
     temperature: float
     num_anchors: int
+    average: str                 # voxel | point: what each term's mean weighs equally
 
     def build(self) -> Stage1LossConfig:
         return Stage1LossConfig(**self.__dict__)
@@ -124,6 +129,8 @@ class TrainConfig:
             (isinstance(self.data.sources, list) and all(isinstance(s, dict) and "name" in s for s in self.data.sources),
              "data.sources must be a list of mappings, each with a dataset `name`"),
             (self.data.max_points >= 0 and self.data.max_range >= 0, "data.max_points and max_range must be >= 0"),
+            (self.data.num_workers >= 0 and self.data.prefetch_factor >= 1,
+             "data.num_workers must be >= 0 and data.prefetch_factor >= 1"),
         ]
         for ok, message in checks:
             if not ok:
@@ -141,6 +148,9 @@ class Stage1Config(TrainConfig):
         super().validate()
         if self.augment.max_rotation_deg < 0 or self.augment.max_translation < 0:
             raise ConfigError("augment ranges must be >= 0")
+        if not 0 <= self.teacher.min_depth < self.teacher.max_depth:
+            raise ConfigError(f"teacher.min_depth and max_depth must satisfy 0 <= min_depth < max_depth, "
+                              f"got {self.teacher.min_depth} and {self.teacher.max_depth}")
         try:
             self.loss.build()
             self.teacher.build("cpu")
@@ -189,6 +199,9 @@ class Stage2Config(TrainConfig):
         super().validate()
         a = self.augment
         checks = [
+            (bool(self.init), "stage2 needs an init: pass --init CKPT (a Stage-1 checkpoint, the paper's "
+                              f"recipe) or set `init: {INIT_SCRATCH}` (--set init={INIT_SCRATCH}: random "
+                              "weights, the paper's Stage-2-only ablation)"),
             (self.variant in VARIANTS, f"variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}"),
             (self.variant != "paper" or (a.query_yaw_deg == 0 and a.query_tilt_deg == 0),
              "variant paper has no heading augmentation (query_yaw_deg and query_tilt_deg 0): call it custom"),
@@ -215,6 +228,9 @@ CONFIG_CLASSES = {"stage1": Stage1Config, "stage2": Stage2Config}
 #: Stage-2 recipe labels (recorded in the checkpoint): the paper's, the relocalization
 #: heading recipe, or anything else the user sets.
 VARIANTS = ("paper", "relocalization", "custom")
+#: Stage 2's `init` for random initial weights: the paper's Stage-2-only control. Said out loud,
+#: never the default of an empty `init`, so a forgotten --init cannot train the ablation silently.
+INIT_SCRATCH = "scratch"
 
 
 def source_label(source: dict) -> str:

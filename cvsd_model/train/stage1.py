@@ -3,12 +3,15 @@
 One micro-batch, per frame (paper, "Stage-1", Appendix A):
   1. the point budget bounds the frame (config data.max_points / max_range);
   2. the teacher maps every camera image to a (C, 32, 64) patch-token map; the maps are lifted
-     onto the points (cvsd_model.teacher.lifting): features f_i for the visible set I;
+     onto the points (cvsd_model.teacher.lifting, depths in [teacher.min_depth, max_depth]):
+     features f_i for the visible set I, averaged over every camera that sees point i;
   3. view B = T_aug view A (random-axis rotation of U[-15, 15] deg, t ~ U[-2, 2]^3 m), the same
-     points in the same order; M_rv anchors are drawn among the N points;
+     points in the same order; M_rv anchors are drawn among the N points, at most one per voxel
+     of either view (cvsd_model.train.voxels);
   4. both views of every frame go through the student in one stacked forward pass (one cloud
      id per view), and the raw point embeddings Phi^A, Phi^B enter the Stage-1 objective with
-     z_i = W_proj f_i (cvsd_model.losses.stage1_losses), averaged over the frames.
+     z_i = W_proj f_i (cvsd_model.losses.stage1_losses; means per voxel or per point as
+     loss.average says), averaged over the frames.
 
 Only the student's backbone and descriptor head and the projector W_proj are trained: the
 confidence head belongs to Stage 2 (frozen here, so it keeps its initial weights and DDP sees
@@ -36,6 +39,7 @@ from cvsd_model.network import CvsdNetwork, NetworkConfig
 from cvsd_model.teacher.dinov2 import DinoV2Teacher
 from cvsd_model.teacher.lifting import LiftedFeatures, ViewFeatures, lift_features
 from cvsd_model.train.config import Stage1Config, source_label
+from cvsd_model.train.voxels import point_voxels, unique_voxel_anchors
 
 PROJECTOR_FILE = "stage1_projector.safetensors"
 
@@ -50,6 +54,11 @@ class FrameSlice:
     visible: torch.Tensor        # (|I|,) point indices seen by a camera
     teacher: torch.Tensor        # (|I|, C) lifted teacher features
     anchors: torch.Tensor        # (M,) InfoNCE anchor indices
+    voxel: torch.Tensor          # (n,) each point's voxel id in view A (per-voxel averaging)
+    # A frame whose teacher maps were not all cached when a DataLoader worker built it: the
+    # budgeted frame, lifted by Stage1Task.finish_batch in the main process (visible and
+    # teacher are None until then).
+    pending: LidarCameraFrame | None = None
 
 
 @dataclass
@@ -61,7 +70,7 @@ class Stage1Batch:
     def to(self, device: torch.device) -> "Stage1Batch":
         return Stage1Batch(self.points.to(device), self.cloud.to(device), [
             FrameSlice(f.offset_a, f.offset_b, f.num_points, f.visible.to(device), f.teacher.to(device),
-                       f.anchors.to(device)) for f in self.frames])
+                       f.anchors.to(device), f.voxel.to(device)) for f in self.frames])
 
 
 class Stage1Model(nn.Module):
@@ -84,7 +93,8 @@ class Stage1Model(nn.Module):
                 phi_a = embeddings[frame.offset_a:frame.offset_a + frame.num_points].float()
                 phi_b = embeddings[frame.offset_b:frame.offset_b + frame.num_points].float()
                 z = self.projector(frame.teacher.float())
-                terms = stage1_losses(phi_a, phi_b, z, frame.visible, frame.anchors, self.loss_config)
+                terms = stage1_losses(phi_a, phi_b, z, frame.visible, frame.anchors, self.loss_config,
+                                      frame.voxel)
                 for key, value in terms.items():
                     totals[key] = totals.get(key, 0.0) + value / len(batch.frames)
         return totals
@@ -118,6 +128,7 @@ class Stage1Task:
         self.teacher = teacher or DinoV2Teacher(config.teacher.build(default_device))
         self.budget = PointBudget(config.data.max_points, config.data.max_range)
         self.loss_config = config.loss.build()
+        self.voxel_size = config.network_config().backbone.voxel_size
 
     # ------------------------------------------------------------------ Trainer protocol
     def build_model(self) -> Stage1Model:
@@ -131,27 +142,45 @@ class Stage1Task:
         return len(self.frames)
 
     def make_batch(self, indices: list[int], rng: np.random.Generator) -> Stage1Batch:
+        return self.finish_batch(self.load_batch(indices, rng))
+
+    def load_batch(self, indices: list[int], rng: np.random.Generator) -> Stage1Batch:
+        """make_batch without the teacher forward (a DataLoader worker's part: read, decode,
+        budget, augment, lift cached maps); frames with a map not cached stay pending."""
         points, clouds, slices = [], [], []
         offset = 0
         for b, index in enumerate(indices):
             frame = self.budget.apply(self.frames[index], rng)
-            lifted = self.lift(frame)
+            lifted = self.lift_cached(frame)
             view_a = frame.points
             T = random_rigid_view(rng, self.config.augment.max_rotation_deg, self.config.augment.max_translation)
             view_b = view_a.copy()
             view_b[:, :3] = (view_a[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
             n = view_a.shape[0]
-            anchors = rng.choice(n, size=min(self.loss_config.num_anchors, n), replace=False)
+            voxel_a = point_voxels(view_a, self.voxel_size)
+            anchors = unique_voxel_anchors(voxel_a, point_voxels(view_b, self.voxel_size),
+                                           self.loss_config.num_anchors, rng)
             points += [view_a, view_b]
             clouds += [np.full(n, 2 * b), np.full(n, 2 * b + 1)]
-            slices.append(FrameSlice(offset, offset + n, n, lifted.index, lifted.features,
-                                     torch.from_numpy(np.sort(anchors)).long()))
+            visible, teacher = (lifted.index, lifted.features) if lifted is not None else (None, None)
+            slices.append(FrameSlice(offset, offset + n, n, visible, teacher,
+                                     torch.from_numpy(anchors).long(), torch.from_numpy(voxel_a).long(),
+                                     pending=None if lifted else frame))
             offset += 2 * n
         return Stage1Batch(torch.from_numpy(np.concatenate(points)), torch.from_numpy(np.concatenate(clouds)).long(),
                            slices)
 
+    def finish_batch(self, batch: Stage1Batch) -> Stage1Batch:
+        """Lift the pending frames, running the teacher (on its device, in this process) for
+        the maps not cached; the same features as a cache hit (rounded to cache_dtype)."""
+        for frame in batch.frames:
+            if frame.pending is not None:
+                lifted = self.lift(frame.pending)
+                frame.visible, frame.teacher, frame.pending = lifted.index, lifted.features, None
+        return batch
+
     def to_device(self, batch: Stage1Batch, device: torch.device) -> Stage1Batch:
-        return batch.to(device)
+        return self.finish_batch(batch).to(device)
 
     def export(self, model: nn.Module, directory: Path, step: int) -> Path:
         teacher = self.teacher
@@ -167,13 +196,24 @@ class Stage1Task:
 
     # ------------------------------------------------------------------ shared with eval / viz
     def lift(self, frame: LidarCameraFrame) -> LiftedFeatures:
-        """The teacher's features lifted onto `frame`'s points (all its cameras)."""
+        """The teacher's features lifted onto `frame`'s points (all its cameras, within the
+        configured visibility depth range)."""
         if not frame.cameras:
             raise ValueError(f"frame {frame.name} has no camera: Stage 1 needs camera images")
-        maps = self.teacher([camera.image for camera in frame.cameras])
+        return self._lift_maps(frame, self.teacher([camera.image for camera in frame.cameras]))
+
+    def lift_cached(self, frame: LidarCameraFrame) -> LiftedFeatures | None:
+        """`lift(frame)` from cached teacher maps only; None unless every camera's is cached."""
+        if not frame.cameras:
+            raise ValueError(f"frame {frame.name} has no camera: Stage 1 needs camera images")
+        maps = self.teacher.cached([camera.image for camera in frame.cameras])
+        return None if any(m is None for m in maps) else self._lift_maps(frame, maps)
+
+    def _lift_maps(self, frame: LidarCameraFrame, maps) -> LiftedFeatures:
         views = [ViewFeatures(maps[v], camera.intrinsics, camera.T_cam_lidar, camera.image_size)
                  for v, camera in enumerate(frame.cameras)]
-        return lift_features(torch.from_numpy(frame.points[:, :3]), views)
+        return lift_features(torch.from_numpy(frame.points[:, :3]), views, self.config.teacher.min_depth,
+                             self.config.teacher.max_depth)
 
 
 @torch.no_grad()

@@ -1,8 +1,13 @@
 """Stage 2: pairwise registration fine-tuning of the student (paper, "Stage-2", Appendix A).
 
+Initial weights: `init` is a Stage-1 checkpoint (the paper's recipe) or `scratch` (random
+weights: the paper's Stage-2-only ablation); there is no silent default, and the exported
+checkpoint's metadata["init"] records which (the checkpoint's path and SHA-256, or the ablation).
+
 One micro-batch, per pair (query = source, target), through the modules inference runs:
-  1. density-aware point dropout on each scan independently (p 0.5, rho ~ U[0.25, 1], at least
-     500 points kept), the point budget, and the recipe's query heading: `paper` adds none
+  1. the point budget, then density-aware point dropout on each scan independently (p 0.5,
+     rho ~ U[0.25, 1], at least 500 points kept) on what the budget left, so dropout acts on
+     the model's input whatever the budget; and the recipe's query heading: `paper` adds none
      (its pairs have small relative rotations), `relocalization` rotates the query by a
      uniform yaw in [-query_yaw_deg, query_yaw_deg] and a roll / pitch in +-query_tilt_deg;
   2. both scans of every pair in one forward pass of the weight-shared (Siamese) network;
@@ -32,7 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cvsd_model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from cvsd_model.checkpoint import CheckpointError, file_sha256, load_checkpoint, save_checkpoint
 from cvsd_model.data.augment import point_dropout
 from cvsd_model.datasets.frames import PointBudget
 from cvsd_model.descriptors.cvsd import confidence_weights, superpoint_descriptors
@@ -40,7 +45,7 @@ from cvsd_model.geometry import rotation_about_axis, weighted_kabsch
 from cvsd_model.losses import Stage2LossConfig, correspondence_loss, pose_loss, rotation_angle, spatial_positives
 from cvsd_model.matching import match_descriptors
 from cvsd_model.network import CvsdNetwork
-from cvsd_model.train.config import Stage2Config, source_label
+from cvsd_model.train.config import INIT_SCRATCH, Stage2Config, source_label
 
 
 @dataclass
@@ -189,10 +194,13 @@ class Stage2Task:
         self.data_labels = list(data_labels or [])
         self.budget = PointBudget(config.data.max_points, config.data.max_range)
         self.init_info = None
+        self.init_record: dict | None = None
 
     def initial_network(self) -> CvsdNetwork:
-        """From the Stage-1 (or earlier Stage-2) checkpoint `init`, or freshly initialised."""
-        if not self.config.init:
+        """From the Stage-1 (or earlier Stage-2) checkpoint `init`, or freshly initialised for
+        `init: scratch`; sets `init_record`, what the exported checkpoint says it started from."""
+        if self.config.init == INIT_SCRATCH:
+            self.init_record = {"kind": "scratch", "ablation": "stage2_only"}
             return CvsdNetwork(self.config.network_config())
         network, info = load_checkpoint(self.config.init)
         if info.metadata.get("stage") not in ("stage1", "stage2"):
@@ -202,6 +210,9 @@ class Stage2Task:
             raise CheckpointError(f"{info.path}: the config's network differs from the init checkpoint's; "
                                   "leave `network: {}` to take the checkpoint's architecture")
         self.init_info = info
+        self.init_record = {"kind": "checkpoint", "path": str(Path(self.config.init).expanduser().resolve()),
+                            "sha256": file_sha256(info.path), "stage": info.metadata.get("stage"),
+                            "steps": info.metadata.get("steps")}
         return network
 
     # ------------------------------------------------------------------ Trainer protocol
@@ -225,12 +236,17 @@ class Stage2Task:
         return [self.sampler.draw(k) for k in range(global_index * batch_size, (global_index + 1) * batch_size)]
 
     def prepare(self, sample: PairSample, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Dropout, budget and query heading of one pair: (source, target, T_target_source)."""
+        """Budget, dropout and query heading of one pair: (source, target, T_target_source).
+
+        The budget comes first: dropout keeps a share rho of the scan it is given, so applied to
+        the full scan it would vanish under any budget below rho_min of the scan (a KITTI scan
+        of 124k points, budget 20k: always cut to 20k, with or without dropout).
+        """
         aug = self.config.augment
         clouds = []
         for cloud in (sample.source, sample.target):
-            cloud = point_dropout(cloud, aug.dropout_p, aug.dropout_rho_min, aug.dropout_min_points, rng)
-            clouds.append(self.budget.apply_points(np.asarray(cloud, dtype=np.float32), rng, sample.name))
+            cloud = self.budget.apply_points(np.asarray(cloud, dtype=np.float32), rng, sample.name)
+            clouds.append(point_dropout(cloud, aug.dropout_p, aug.dropout_rho_min, aug.dropout_min_points, rng))
         source, target = clouds
         T = np.asarray(sample.T_target_source, dtype=np.float64)
         if aug.query_yaw_deg > 0 or aug.query_tilt_deg > 0:
@@ -256,11 +272,16 @@ class Stage2Task:
 
     def export(self, model: nn.Module, directory: Path, step: int) -> Path:
         aug = self.config.augment
+        init = self.init_record
+        if init is None:  # export without build_model (the trainer always builds first)
+            raise RuntimeError("Stage2Task.export before initial_network: the init is unknown")
+        started = (f"from {init['path']} ({init['stage']}, sha256 {init['sha256'][:12]})"
+                   if init["kind"] == "checkpoint"
+                   else "from scratch (init: scratch, no Stage-1 distillation: the paper's Stage-2-only ablation)")
         notes = (f"Stage-2 fine-tuning, recipe {self.config.variant} (query yaw +-{aug.query_yaw_deg:g} deg, "
-                 f"tilt +-{aug.query_tilt_deg:g} deg), "
-                 + (f"from {self.config.init}" if self.config.init else "from scratch (no Stage-1 distillation)"))
+                 f"tilt +-{aug.query_tilt_deg:g} deg), {started}")
         return save_checkpoint(model.network, directory, stage="stage2", steps=step, data=self.data_labels,
-                               notes=notes, overwrite=True)
+                               notes=notes, overwrite=True, init=init)
 
 
 @torch.no_grad()

@@ -2,8 +2,9 @@
 
     for step in range(start, steps):
         for each of grad_accumulation micro-batches:
-            seed the micro-batch's RNGs from (seed, global micro-batch index)
-            batch = task.make_batch(sample indices, rng)
+            batch = next(loader)                        # built ahead: MicroBatches[g] in a worker
+            batch = task.to_device(batch, device)       # main-process finishing (teacher misses)
+            seed torch's RNG from (seed, g)
             terms = model(batch)                       # named scalars, terms["total"] the objective
             (terms["total"] / grad_accumulation).backward()     (DDP syncs on the last one)
         clip, optimizer.step(), scheduler.step()
@@ -16,6 +17,16 @@ anchors, drop path, order shuffling) from seeds derived from (seed, g) alone. So
 repeats the uninterrupted one exactly, and W ranks x 1 micro-batch compute the same gradients as
 1 rank x W accumulated micro-batches (up to float summation order). The RNG states are stored in
 the training state as well, for anything outside this scheme.
+
+Data: a `torch.utils.data.DataLoader` over this rank's global micro-batch indices from the
+resume step on (`MicroBatches`, `RankMicroBatches`) builds batches ahead of the step in
+`data.num_workers` worker processes (`data.prefetch_factor` batches each; pinned memory on
+CUDA). MicroBatches[g] seeds from (seed, g) and builds the batch with the task's `load_batch`
+(or `make_batch`), so a worker builds exactly the batch the main process would: the workers
+change when a batch is ready, never what it holds (num_workers 0 builds it in the loop). What
+must stay in the main process (Stage 1's teacher forward on the GPU, for cache misses) is done
+by `task.to_device`. Each row records `data_seconds`: the time the step waited for its batches
+(blocked on the loader, plus that finishing and the copy to the device).
 
 Distributed: under `torchrun` (WORLD_SIZE > 1) the process group is gloo on CPU and nccl on
 CUDA, the module is wrapped in DistributedDataParallel, only rank 0 writes files.
@@ -74,7 +85,12 @@ class StageTask(Protocol):
     def make_batch(self, indices: list[int], rng: np.random.Generator) -> Any:
         """A micro-batch of the given sample indices, on the CPU."""
 
-    def to_device(self, batch: Any, device: torch.device) -> Any: ...
+    # Optional: load_batch(indices, rng), the part of make_batch a DataLoader worker may run
+    # (disk, decode, augmentation; never a GPU model), leaving the rest to to_device, which
+    # runs in the main process. Absent: workers run make_batch.
+
+    def to_device(self, batch: Any, device: torch.device) -> Any:
+        """The batch on `device` (in the main process: finishes what load_batch left)."""
 
     def export(self, model: nn.Module, directory: Path, step: int) -> Path:
         """Write the inference checkpoint of `model` (unwrapped) after `step` steps."""
@@ -133,6 +149,16 @@ def micro_batch_seed(seed: int, global_index: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([int(seed), int(global_index)])
 
 
+def micro_batch_torch_seed(seed: int, global_index: int) -> int:
+    """torch's seed for micro-batch `global_index` (its data and its forward alike)."""
+    return int(micro_batch_seed(seed, global_index).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+def global_micro_batch(step: int, micro: int, rank: int, world: int, accumulation: int) -> int:
+    """g of micro-batch `micro` of optimizer step `step` on `rank`."""
+    return step * world * accumulation + micro * world + rank
+
+
 def sample_indices(seed: int, num_samples: int, global_index: int, batch_size: int) -> list[int]:
     """Samples of micro-batch `global_index`: a seeded permutation per epoch, read in order."""
     out = []
@@ -141,6 +167,82 @@ def sample_indices(seed: int, num_samples: int, global_index: int, batch_size: i
         permutation = np.random.default_rng([int(seed), epoch, 7]).permutation(num_samples)
         out.append(int(permutation[position]))
     return out
+
+
+class MicroBatches(torch.utils.data.Dataset):
+    """Micro-batches by global index: self[g] is micro-batch g of the run, built from (seed, g)
+    alone (its samples, its numpy generator, torch's seed), wherever and whenever it is built."""
+
+    def __init__(self, task: StageTask, seed: int, batch_size: int):
+        self.task, self.seed, self.batch_size = task, int(seed), int(batch_size)
+        self.num_samples = task.num_samples()
+
+    def __getitem__(self, g: int) -> "LoadedBatch":
+        rng = np.random.default_rng(micro_batch_seed(self.seed, g))
+        torch.manual_seed(micro_batch_torch_seed(self.seed, g))
+        indices = getattr(self.task, "sample_indices", lambda *_: None)(g, self.batch_size)
+        if indices is None:
+            indices = sample_indices(self.seed, self.num_samples, g, self.batch_size)
+        load = getattr(self.task, "load_batch", None) or self.task.make_batch
+        return LoadedBatch(int(g), load(indices, rng))
+
+
+class RankMicroBatches(torch.utils.data.Sampler):
+    """This rank's global micro-batch indices of steps [start, stop), in the order the loop
+    consumes them."""
+
+    def __init__(self, start: int, stop: int, accumulation: int, world: int, rank: int):
+        self.start, self.stop = int(start), max(int(stop), int(start))
+        self.accumulation, self.world, self.rank = int(accumulation), int(world), int(rank)
+
+    def __iter__(self):
+        for step in range(self.start, self.stop):
+            for micro in range(self.accumulation):
+                yield global_micro_batch(step, micro, self.rank, self.world, self.accumulation)
+
+    def __len__(self) -> int:
+        return (self.stop - self.start) * self.accumulation
+
+
+@dataclasses.dataclass
+class LoadedBatch:
+    """A micro-batch out of the loader with its index g. pin_memory() (the DataLoader's pin
+    thread, on CUDA) pins every CPU tensor in it, whatever the stage's batch type."""
+
+    index: int
+    batch: Any
+
+    def pin_memory(self) -> "LoadedBatch":
+        return LoadedBatch(self.index, map_tensors(self.batch, lambda t: t.pin_memory()))
+
+
+def map_tensors(obj: Any, fn) -> Any:
+    """`obj` with fn applied to every tensor inside it (dataclasses, lists, tuples, dicts);
+    what holds no tensor is returned as it is."""
+    if isinstance(obj, torch.Tensor):
+        return fn(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        changes = {}
+        for f in dataclasses.fields(obj):
+            if f.init:
+                value = getattr(obj, f.name)
+                new = map_tensors(value, fn)
+                if new is not value:
+                    changes[f.name] = new
+        return dataclasses.replace(obj, **changes) if changes else obj
+    if isinstance(obj, (list, tuple)):
+        items = [map_tensors(v, fn) for v in obj]
+        if all(a is b for a, b in zip(items, obj)):
+            return obj
+        return type(obj)(*items) if hasattr(obj, "_fields") else type(obj)(items)
+    if isinstance(obj, dict):
+        items = {k: map_tensors(v, fn) for k, v in obj.items()}
+        return obj if all(items[k] is obj[k] for k in obj) else type(obj)(items)
+    return obj
+
+
+def _loaded_as_is(item: LoadedBatch) -> LoadedBatch:
+    return item  # batch_size None: no collation (a module-level function: workers may pickle it)
 
 
 def _git_commit() -> str:
@@ -199,6 +301,21 @@ class Trainer:
         with open(self.run_dir / "runs.jsonl", "a") as handle:
             handle.write(json.dumps(run) + "\n")
 
+    def _loader(self, start: int, stop: int) -> torch.utils.data.DataLoader:
+        """This rank's micro-batches of steps [start, stop), built ahead by data.num_workers."""
+        cfg = self.config
+        workers = cfg.data.num_workers
+        return torch.utils.data.DataLoader(
+            MicroBatches(self.task, cfg.seed, cfg.batch_size),
+            sampler=RankMicroBatches(start, stop, cfg.grad_accumulation, self.dist.world_size,
+                                     self.dist.rank),
+            batch_size=None, collate_fn=_loaded_as_is, num_workers=workers,
+            prefetch_factor=cfg.data.prefetch_factor if workers else None,
+            pin_memory=self.device.type == "cuda",
+            # Its own generator: creating the loader draws the workers' base seed, which must
+            # not come from (and advance) the global RNG that seeds the model.
+            generator=torch.Generator().manual_seed(cfg.seed))
+
     # ---------------------------------------------------------------- loop
     def fit(self, until: int | None = None) -> list[dict[str, float]]:
         """Train up to `config.steps` (or stop after step `until`, as an interrupted job would:
@@ -228,26 +345,30 @@ class Trainer:
             module = nn.parallel.DistributedDataParallel(
                 model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         writer = _MetricsWriter(self.run_dir, start) if self.dist.is_main else None
-        num_samples = task.num_samples()
         accumulation, world = cfg.grad_accumulation, self.dist.world_size
         use_bf16 = self.precision.precision == "bfloat16"
         bar = tqdm(total=cfg.steps, initial=start, desc=f"{task.name}", unit="step", dynamic_ncols=True,
                    disable=not (self.progress and self.dist.is_main))
         model.train()
+        stop = min(cfg.steps, until if until is not None else cfg.steps)
+        batches = iter(self._loader(start, stop))
         try:
-            for step in range(start, min(cfg.steps, until if until is not None else cfg.steps)):
+            for step in range(start, stop):
                 tic = time.perf_counter()
                 optimizer.zero_grad(set_to_none=True)
                 sums: dict[str, float] = {}
+                waited = 0.0
                 for micro in range(accumulation):
-                    g = step * world * accumulation + micro * world + self.dist.rank
-                    seed_seq = micro_batch_seed(cfg.seed, g)
-                    rng = np.random.default_rng(seed_seq)
-                    torch.manual_seed(int(seed_seq.generate_state(1, dtype=np.uint64)[0] >> 1))
-                    indices = getattr(task, "sample_indices", lambda *_: None)(g, cfg.batch_size)
-                    if indices is None:
-                        indices = sample_indices(cfg.seed, num_samples, g, cfg.batch_size)
-                    batch = task.to_device(task.make_batch(indices, rng), self.device)
+                    g = global_micro_batch(step, micro, self.dist.rank, world, accumulation)
+                    wait = time.perf_counter()
+                    loaded = next(batches)
+                    if loaded.index != g:  # the sampler's order is the loop's: a bug otherwise
+                        raise RuntimeError(f"data loader gave micro-batch {loaded.index}, expected {g}")
+                    batch = task.to_device(loaded.batch, self.device)
+                    waited += time.perf_counter() - wait
+                    # The forward's random numbers (drop path, ...) from (seed, g) as well,
+                    # whichever process built the batch and whatever it drew doing so.
+                    torch.manual_seed(micro_batch_torch_seed(cfg.seed, g))
                     sync = contextlib.nullcontext()
                     if self.dist.enabled and micro < accumulation - 1:
                         sync = module.no_sync()
@@ -265,7 +386,8 @@ class Trainer:
                 scheduler.step()
                 done = step + 1
                 row = self._reduce(sums)
-                row.update(step=done, lr=lr, seconds=time.perf_counter() - tic, **group_lrs)
+                row.update(step=done, lr=lr, seconds=time.perf_counter() - tic, data_seconds=waited,
+                           **group_lrs)
                 self.history.append(row)
                 if writer and (done % cfg.log_every == 0 or done == cfg.steps):
                     writer.write(row)
@@ -274,6 +396,7 @@ class Trainer:
                 if done % cfg.checkpoint_every == 0 or done == cfg.steps:
                     self._checkpoint(model, optimizer, scheduler, done)
         finally:
+            del batches  # shuts the loader's workers down
             bar.close()
             if writer:
                 writer.close()
@@ -331,7 +454,8 @@ class _MetricsWriter:
 
     def write(self, row: dict[str, float]) -> None:
         if self.fields is None:
-            first = ["step", "lr"] + sorted(k for k in row if k.startswith("lr_")) + ["seconds"]
+            first = ["step", "lr"] + sorted(k for k in row if k.startswith("lr_")) + \
+                [k for k in ("seconds", "data_seconds") if k in row]
             self.fields = first + sorted(k for k in row if k not in first)
             self._rewrite()
         with open(self.path, "a", newline="") as handle:
@@ -341,7 +465,7 @@ class _MetricsWriter:
             step = int(row["step"])
             for key, value in row.items():
                 if key not in ("step",):
-                    tag = key if key == "seconds" or key.startswith("lr") else f"loss/{key}"
+                    tag = key if key.endswith("seconds") or key.startswith("lr") else f"loss/{key}"
                     self.tensorboard.add_scalar(tag, value, step)
             self.tensorboard.flush()
 
