@@ -70,9 +70,10 @@ REFERENCE_CHECK = (0.25, 1.0)  # the fine stage from a usable reference moves it
 # ----------------------------------------------------------------------------- the relocalizer
 
 
-def node_relocalizer(cache_dir: Path | None, describe: str = "auto"):
+def node_relocalizer(cache_dir: Path | None, describe: str = "auto", recipe_overrides: dict | None = None):
     """The relocalizer with register_node's defaults (config/register_node.yaml, the product recipe);
-    describe "per_submap" describes maps submap by submap (as before issue 21) to compare."""
+    describe "per_submap" describes maps submap by submap (as before issue 21) to compare;
+    recipe_overrides: flat recipe keys on top (bench/gpu.py: backend cvsd)."""
     from dataclasses import replace
 
     import yaml
@@ -87,7 +88,7 @@ def node_relocalizer(cache_dir: Path | None, describe: str = "auto"):
 
     node = yaml.safe_load((REPO / "config" / "register_node.yaml").read_text())["register_node"]["ros__parameters"]
     recipe, settings = node_recipe_and_map_settings()   # the node's recipe and map layout, as it reads them
-    registrator = Registrator(load_config(**recipe))
+    registrator = Registrator(load_config(**{**recipe, **(recipe_overrides or {})}))
     settings = replace(settings, describe=describe)
     cache = MapCache(cache_dir) if cache_dir else None
     floor = CovarianceFloor(node["covariance_floor_position"], math.radians(node["covariance_floor_rotation_deg"]))

@@ -127,13 +127,21 @@ def available_backends() -> list[str]:
 
 def make_backend(name: str, config: Any) -> DescriptorBackend:
     """Build the backend `name` from the full RegistrationConfig (each takes what it needs)."""
-    _import_builtin_backends()
+    _import_builtin_backends(name)
     if name not in _BACKENDS:
+        _import_builtin_backends()
         raise ValueError(f"unknown descriptor backend {name!r}; available: {', '.join(sorted(_BACKENDS))}")
     return _BACKENDS[name](config)
 
 
-def _import_builtin_backends() -> None:
-    # Imported lazily so that `cvsd_model.descriptors` does not pull in Open3D / the network
-    # until a backend is actually used.
-    from cvsd_model.descriptors import cvsd, fpfh  # noqa: F401
+_BUILTIN_BACKENDS = ("cvsd", "fpfh")
+
+
+def _import_builtin_backends(name: str | None = None) -> None:
+    """Import the built-in backend `name` (None: all of them). Imported lazily, and only the one
+    asked for, so that `cvsd_model.descriptors` does not pull in Open3D / the network until a
+    backend is used, and the cvsd backend runs where Open3D is not installed."""
+    import importlib
+
+    for builtin in _BUILTIN_BACKENDS if name is None or name not in _BUILTIN_BACKENDS else (name,):
+        importlib.import_module(f"cvsd_model.descriptors.{builtin}")

@@ -1,0 +1,65 @@
+"""bench/gpu.py, the prepared GPU run of issue 22: what it reports from its rows, that a part
+that fails or runs out is named instead of sinking the run, and that the learned backend loads
+without Open3D (the device image has none)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+import gpu as gpu_bench  # noqa: E402  (bench/gpu.py)
+
+
+def _document(device: str) -> dict:
+    train = [{"stage": "stage1", "precision": "bfloat16", "precision_run": "bfloat16", "step_median_s": 0.25,
+              "peak_cuda_gib": 21.5, "teacher_s": 0.04},
+             {"stage": "stage2", "precision": "float32", "precision_run": "float32", "step_median_s": 2.0,
+              "peak_rss_gib": 13.6, "teacher_s": 0.0}]
+    return {"record": {"command": "python bench/gpu.py", "commit": "abc1234", "date": "2026-12-23",
+                       "machine": "x86_64", "cpu_flags": ["avx2"], "load_average": 0.5},
+            "device": device, "threads": 16, "seconds": 300.0, "failures": {"relocalize": "did not finish within 170 s"},
+            "parts": {"train": train, "data_wait": None,
+                      "describe": {"rows": [{"precision": "bfloat16", "ran": "bfloat16", "median_s": 0.042,
+                                             "seconds": [0.041, 0.042, 0.043], "points": 124668,
+                                             "superpoints": 2048}]},
+                      "relocalize": None}}
+
+
+def test_render_reports_rates_memory_and_the_parts_that_did_not_run():
+    text = gpu_bench.render(_document("NVIDIA H100 80GB HBM3"))
+    # samples / s is one sample per step at batch 1: 1 / 0.25 s and 1 / 2 s.
+    assert "| stage1 | bfloat16 (bfloat16) | 0.25 | 4.00 | 21.50 GiB GPU | 0.04 |" in text
+    assert "| stage2 | float32 (float32) | 2.00 | 0.50 | 13.60 GiB RSS | - |" in text
+    assert "median 42 ms over 3" in text
+    assert "relocalize: not measured (did not finish within 170 s)" in text
+    assert "No GPU rows yet" not in text
+
+
+def test_a_cpu_run_says_the_gpu_rows_are_missing():
+    assert "No GPU rows yet" in gpu_bench.render(_document("cpu"))
+
+
+def test_a_failing_child_is_reported_not_raised(tmp_path):
+    script = tmp_path / "fails.py"
+    script.write_text("import sys\nprint('partial output')\nsys.exit('no CUDA here')\n")
+    result, why = gpu_bench.run_json([str(script)], timeout=60)
+    assert result is None and "exit 1" in why and "no CUDA here" in why
+    script.write_text("import time\ntime.sleep(30)\n")
+    result, why = gpu_bench.run_json([str(script)], timeout=1)
+    assert result is None and "within 1 s" in why
+    script.write_text("print('log line')\nprint('{\"ok\": 1}')\n")
+    assert gpu_bench.run_json([str(script)], timeout=60) == ({"ok": 1}, "")
+
+
+def test_the_cvsd_backend_loads_without_importing_open3d():
+    code = ("import sys, json\n"
+            "from cvsd_model.descriptors.base import make_backend\n"
+            "from cvsd_model.config import load_config\n"
+            "try:\n    make_backend('cvsd', load_config(backend='cvsd'))\nexcept ValueError as exc:\n"
+            "    err = str(exc)\n"
+            "print(json.dumps({'open3d': 'open3d' in sys.modules, 'err': err}))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    reply = json.loads(out.stdout.strip().splitlines()[-1])
+    assert "needs a checkpoint" in reply["err"]       # the cvsd backend itself ran
+    assert reply["open3d"] is False
