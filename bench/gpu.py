@@ -24,8 +24,8 @@ ignored folder of the checkout, carry it, and point CVSD_DATA at it). Needs torc
 transformers, small_gicp, scipy, yaml, tqdm; not Open3D (the cvsd parts use the torch
 implementations).
 
-    .venv/bin/python bench/gpu.py --device cpu --threads 2 --train-steps 1 --repeats 2 --town-m 150 \
-        --part-timeout 600                                       # CPU figures, rewrites the docs section
+    .venv/bin/python bench/gpu.py --device cpu --threads 2 --train-steps 1 --precisions float32 \
+        --repeats 2 --town-m 150 --part-timeout 420             # CPU figures, rewrites the docs section
     python bench/gpu.py --device cuda --out $OUT                 # on a device machine
     .venv/bin/python bench/gpu.py --from-json bench/results/gpu.json   # re-render
 """
@@ -154,7 +154,7 @@ def run_all(args) -> dict:
     started = time.perf_counter()
     parts: dict = {}
     train_rows, failures = [], {}
-    for stage, precision in ((s, p) for s in ("stage1", "stage2") for p in ("float32", "bfloat16")):
+    for stage, precision in ((s, p) for s in ("stage1", "stage2") for p in args.precisions):
         spec = {"stage": stage, "precision": precision, "threads": args.threads, "steps": args.train_steps,
                 "warmup": 1, "frame": 0, "device": args.device}
         row, why = run_json(["bench/train.py", "--worker", json.dumps(spec)], args.part_timeout)
@@ -243,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 16))
     parser.add_argument("--train-steps", type=int, default=3)
+    parser.add_argument("--precisions", nargs="+", default=["float32", "bfloat16"],
+                        help="train rows (a CPU without native bfloat16 emulates it: hours for Stage 1)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--queries-per-kind", type=int, default=2)
     parser.add_argument("--town-m", type=float, default=300.0, help="relocalize: the simulated town's size")
