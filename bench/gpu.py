@@ -213,7 +213,7 @@ def render(doc: dict) -> str:
         teacher = f"{r['teacher_s']:.2f}" if r["stage"] == "stage1" else "-"
         # One sample = one frame (Stage 1, both views) or one pair (Stage 2) per step at batch 1.
         lines.append(f"| {r['stage']} | {r['precision']} ({r['precision_run']}) | {r['step_median_s']:.2f} | "
-                     f"{1.0 / r['step_median_s']:.2f} | {memory} | {teacher} |")
+                     f"{1.0 / r['step_median_s']:.3g} | {memory} | {teacher} |")
     wait = parts.get("data_wait")
     if wait:
         lines += ["", "Data wait (Stage 1, tiny student, ViT-S teacher; see Training data pipeline): "

@@ -29,8 +29,8 @@ def _document(device: str) -> dict:
 def test_render_reports_rates_memory_and_the_parts_that_did_not_run():
     text = gpu_bench.render(_document("NVIDIA H100 80GB HBM3"))
     # samples / s is one sample per step at batch 1: 1 / 0.25 s and 1 / 2 s.
-    assert "| stage1 | bfloat16 (bfloat16) | 0.25 | 4.00 | 21.50 GiB GPU | 0.04 |" in text
-    assert "| stage2 | float32 (float32) | 2.00 | 0.50 | 13.60 GiB RSS | - |" in text
+    assert "| stage1 | bfloat16 (bfloat16) | 0.25 | 4 | 21.50 GiB GPU | 0.04 |" in text
+    assert "| stage2 | float32 (float32) | 2.00 | 0.5 | 13.60 GiB RSS | - |" in text
     assert "median 42 ms over 3" in text
     assert "relocalize: not measured (did not finish within 170 s)" in text
     assert "No GPU rows yet" not in text
