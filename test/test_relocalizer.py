@@ -29,12 +29,16 @@ from cvsd_ros.relocalizer import (
     MapSettings,
     QueryJob,
     Relocalizer,
+    SearchBudget,
     build_map,
     pose_covariance,
     split_into_submaps,
     voxel_downsample,
 )
 from cvsd_ros.tracking import Hint, SearchRegion
+
+# A search budget no test of the search's outcome reaches, even on a loaded machine.
+UNHURRIED = SearchBudget(max_seconds=120.0)
 
 # A reduced paper recipe (no fine stage, no pose verification) for tests of map handling and
 # worker mechanics that need a registration, not an accurate one.
@@ -316,7 +320,9 @@ def test_submaps_hint_and_gating(registrator):
     town_a = make_town_map(seed=3)
     town_b = make_town_map(seed=4, offset=(100.0, 0.0))
     settings = MapSettings(voxel_size=0.3, submap_size=50.0, submap_overlap=0.0, min_submap_points=200)
-    relocalizer = Relocalizer(registrator, settings, min_confidence=0.9)
+    # The time budget is tested on its own (test_the_search_keeps_to_its_time_budget); here it must
+    # not cut the search short on a loaded machine.
+    relocalizer = Relocalizer(registrator, settings, min_confidence=0.9, budget=UNHURRIED)
     prepared = relocalizer.load_map(np.vstack([town_a, town_b]))
     assert len(prepared.submaps) >= 2
     T_true = live_poses(1, seed=23, town_seed=4)[0]  # a pose the registration places (15 of 20 are)
@@ -541,7 +547,7 @@ def test_a_wrong_hint_widens_until_the_robot_is_found(registrator):
     town_a = make_town_map(seed=3)
     town_b = make_town_map(seed=4, offset=(100.0, 0.0))
     settings = MapSettings(voxel_size=0.3, submap_size=50.0, submap_overlap=0.0, min_submap_points=200)
-    relocalizer = Relocalizer(registrator, settings, min_confidence=0.9,
+    relocalizer = Relocalizer(registrator, settings, min_confidence=0.9, budget=UNHURRIED,
                               search=SearchSettings(widen_after=1, widen_factor=3.0))
     prepared = relocalizer.load_map(np.vstack([town_a, town_b]))
     T_true = live_poses(1, seed=23, town_seed=4)[0]  # a pose the registration places (15 of 20 are)
