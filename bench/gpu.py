@@ -14,15 +14,16 @@ such, the others still run):
    with and without DataLoader workers and the teacher cache);
 3. describe: `Registrator.describe` of the cvsd backend (the paper's network, random weights:
    time does not depend on them) on KITTI 00/000000, float32 and bfloat16, median of repeats;
-4. relocalize: register_node's relocalizer with `backend: cvsd` against a simulated 300 m town,
+4. relocalize: register_node's relocalizer with `backend: cvsd` against a simulated town (200 m),
    live queries of four sensor kinds: seconds per query (the poses are not judged: the network
    is untrained).
 
 Data: ../shared/data, or $CVSD_DATA (a device machine has no ../shared: copy the few files the
 parts read, KITTI object 000000 and KITTI 00 frames 0 and 5 with their calibration, into an
-ignored folder of the checkout, carry it, and point CVSD_DATA at it). Needs torch, safetensors,
-transformers, small_gicp, scipy, yaml, tqdm; not Open3D (the cvsd parts use the torch
-implementations).
+ignored folder of the checkout, carry it, and point CVSD_DATA at it; `--prepare-town` writes the
+relocalize part's simulated town there too, since the simulator ray-casts with Open3D). Needs
+torch, safetensors, transformers, small_gicp, scipy, yaml, tqdm; not Open3D (the cvsd parts use
+the torch implementations).
 
     .venv/bin/python bench/gpu.py --device cpu --threads 2 --train-steps 1 --precisions float32 \
         --repeats 2 --town-m 150 --part-timeout 420             # CPU figures, rewrites the docs section
@@ -112,35 +113,60 @@ def describe_part(args) -> dict:
     return {"rows": rows}
 
 
+QUERY_SENSORS = ("vlp16", "hdl32e", "os1_128", "solid_state")
+
+
+def town_file(town_m: float, queries_per_kind: int) -> Path:
+    return data_root() / f"gpu_town_{town_m:g}m_q{queries_per_kind}.npz"
+
+
+def town_arrays(town_m: float, queries_per_kind: int) -> dict:
+    """The relocalize part's town: its 64-beam map and live queries of four sensor kinds at street
+    poses the drive never visited (any heading). Read from CVSD_DATA where `--prepare-town` wrote
+    it (the simulator ray-casts with Open3D, which a device image lacks), else simulated here."""
+    import numpy as np
+
+    path = town_file(town_m, queries_per_kind)
+    if path.is_file():
+        return dict(np.load(path))
+    from cvsd_model.sim.scenarios import TownScenario
+
+    town = TownScenario.build(seed=3, size_m=town_m, map_sensor="hdl64e")
+    queries = [q for k, sensor in enumerate(QUERY_SENSORS) for q in town.live_queries(sensor, queries_per_kind, seed=40 + k)]
+    return {"map_points": town.map_points.astype(np.float32),
+            "query_points": np.concatenate([q.points for q in queries]).astype(np.float32),
+            "query_sizes": np.array([len(q.points) for q in queries]),
+            "query_poses": np.array([q.T_map_sensor for q in queries]),
+            "query_sensors": np.array([q.sensor for q in queries])}
+
+
 def relocalize_part(args) -> dict:
     import numpy as np
     import torch
-
-    from cvsd_model.sim.scenarios import TownScenario
 
     sys.path.insert(0, str(REPO / "bench"))
     from relocalization import node_relocalizer, run_query
 
     torch.set_num_threads(args.threads)
-    town = TownScenario.build(seed=3, size_m=args.town_m, map_sensor="hdl64e")
-    queries = [q for k, sensor in enumerate(("vlp16", "hdl32e", "os1_128", "solid_state"))
-               for q in town.live_queries(sensor, args.queries_per_kind, seed=40 + k)]
+    town = town_arrays(args.town_m, args.queries_per_kind)
+    starts = np.concatenate([[0], np.cumsum(town["query_sizes"])])
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = random_checkpoint(Path(tmp))
         reloc = node_relocalizer(None, recipe_overrides={
             "backend": "cvsd", "cvsd.checkpoint": str(checkpoint), "device": args.device,
             "fpfh.implementation": "torch"})
         tic = time.perf_counter()
-        reloc.load_map(town.map_points, "town")
+        reloc.load_map(town["map_points"], "town")
         map_seconds = time.perf_counter() - tic
         rows = []
-        for q in queries:
-            row = run_query(reloc, q.points, q.T_map_sensor, np.eye(4))
-            rows.append({"sensor": q.sensor, "points": int(len(q.points)), "seconds": row["seconds"],
+        for k, (T, sensor) in enumerate(zip(town["query_poses"], town["query_sensors"])):
+            points = town["query_points"][starts[k]:starts[k + 1]]
+            row = run_query(reloc, points, T, np.eye(4))
+            rows.append({"sensor": str(sensor), "points": int(len(points)), "seconds": row["seconds"],
                          "accepted": bool(row["accepted"])})
     seconds = [r["seconds"] for r in rows]
-    return {"town_m": args.town_m, "map_points": int(len(town.map_points)), "map_seconds": map_seconds, "rows": rows,
-            "median_s": statistics.median(seconds), "max_s": max(seconds),
+    return {"town_m": args.town_m, "map_points": int(len(town["map_points"])), "map_seconds": map_seconds,
+            "rows": rows, "median_s": statistics.median(seconds), "max_s": max(seconds),
             "heading_note": f"{len(rows)} live queries (VLP-16, HDL-32, OS1-128, solid-state) at street poses "
                             "the 64-beam mapping drive never visited, any heading"}
 
@@ -167,13 +193,14 @@ def run_all(args) -> dict:
     if args.data_wait:
         with tempfile.TemporaryDirectory() as scratch:
             rows = Path(scratch) / "data_wait.json"
+            # It prints its markdown, not JSON: its rows are read from --data-json.
             _, why = run_json(["bench/train.py", "--data-wait", "--no-write", "--data-json", str(rows), "--device",
                                args.device, "--threads", str(args.threads), "--data-steps", "6",
                                "--data-steps-uncached", "2"], args.part_timeout)
             doc = json.loads(rows.read_text()) if rows.is_file() else None
         parts["data_wait"] = doc
         if doc is None:
-            failures["data-wait"] = why or "wrote no rows"
+            failures["data-wait"] = why
         print("data-wait: " + ("done" if doc else failures["data-wait"]), flush=True)
     for name in ("describe", "relocalize"):
         doc, why = run_json([__file__, "--part", name, "--device", args.device, "--threads", str(args.threads),
@@ -217,7 +244,7 @@ def render(doc: dict) -> str:
     wait = parts.get("data_wait")
     if wait:
         lines += ["", "Data wait (Stage 1, tiny student, ViT-S teacher; see Training data pipeline): "
-                  + "; ".join(f"{r['workers']} workers, cache {'on' if r['cache'] else 'off'}: {r['data_share']:.1%}"
+                  + "; ".join(f"workers {r['workers']}, cache {'on' if r['cache'] else 'off'}: {r['data_share']:.1%}"
                               for r in wait["rows"]) + "."]
     describe = parts.get("describe")
     if describe:
@@ -247,15 +274,25 @@ def main(argv: list[str] | None = None) -> int:
                         help="train rows (a CPU without native bfloat16 emulates it: hours for Stage 1)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--queries-per-kind", type=int, default=2)
-    parser.add_argument("--town-m", type=float, default=300.0, help="relocalize: the simulated town's size")
+    parser.add_argument("--town-m", type=float, default=200.0, help="relocalize: the simulated town's size")
     parser.add_argument("--part-timeout", type=float, default=150.0, help="seconds per part")
     parser.add_argument("--no-data-wait", dest="data_wait", action="store_false")
     parser.add_argument("--out", type=Path, help="also copy the results JSON here (a device run's $OUT)")
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--from-json", type=Path)
     parser.add_argument("--part", choices=("describe", "relocalize"), help=argparse.SUPPRESS)
+    parser.add_argument("--prepare-town", action="store_true",
+                        help="only simulate the relocalize part's town into $CVSD_DATA (bench/gpu.sh --prepare)")
     args = parser.parse_args(argv)
     args.argv = list(argv if argv is not None else sys.argv[1:])
+    if args.prepare_town:
+        import numpy as np
+
+        path = town_file(args.town_m, args.queries_per_kind)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, **town_arrays(args.town_m, args.queries_per_kind))
+        print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+        return 0
     if args.part:
         print(json.dumps((describe_part if args.part == "describe" else relocalize_part)(args)))
         return 0

@@ -22,6 +22,8 @@ if [ "${1:-}" = "--prepare" ]; then
   for part in kitti_object kitti_odometry_00 nuscenes_sample; do
     cp -r "../shared/data/$part" .gpu_data/
   done
+  # The relocalize part's town (the simulator needs Open3D, the device image has none).
+  CVSD_DATA="$PWD/.gpu_data" .venv/bin/python bench/gpu.py --prepare-town --town-m 200
   du -sh .whl .gpu_data
   exit 0
 fi
@@ -31,4 +33,4 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH="/tmp/site:$PWD" CVSD_DATA="$PWD/.gpu_data" PYTHONUNBUFFERED=1
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=77
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-python3 bench/gpu.py --device cuda --threads 16 --part-timeout 170 --out "$OUT" --no-write 2>&1 | tee "$OUT/gpu.log"
+python3 bench/gpu.py --device cuda --threads 16 --town-m 200 --part-timeout 170 --out "$OUT" --no-write 2>&1 | tee "$OUT/gpu.log"

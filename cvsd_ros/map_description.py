@@ -94,8 +94,9 @@ class MapDescription:
 
     def superpoint_descriptors(self, submaps: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[Descriptors]:
         """Only the superpoints of each (rows, superpoints, origin) submap (what the descriptor
-        screen reads; no dense copy), gathered for all of them at once (one gather and one
-        normalisation: 625 submaps of a 1 km town in ~0.3 s against ~4 s one by one)."""
+        screen reads; no dense copy), gathered for all of them at once: one gather and one
+        normalisation instead of one per submap (a 1 km town's 625 submaps: 0.56 s of a restart
+        from the cache, where one by one took 9.3 s in a profile on a busy machine)."""
         if not submaps:
             return []
         picked = [np.asarray(rows)[np.asarray(superpoints, dtype=np.int64)] for rows, superpoints, _ in submaps]
@@ -174,8 +175,8 @@ def describe_features(description: MapDescription, registrator, tile_size: float
                       workers: int = 1, progress: Callable[[int, int], None] | None = None,
                       cancelled: Callable[[], bool] = lambda: False) -> MapDescription:
     """Fill in the features of `description`'s dense points (in place), tile by tile, each tile
-    with `describe_margin` of context, from the exact (float64) dense points where the
-    description still has them, else from its float32 points. progress(done, total) after each tile;
+    with `describe_margin` of context, from the exact (float64) dense points that dense_points
+    made (kept until now). progress(done, total) after each tile;
     cancelled() is checked between tiles (raises cvsd_ros.prior_map.Cancelled)."""
     import time
 
@@ -189,7 +190,10 @@ def describe_features(description: MapDescription, registrator, tile_size: float
         raise ValueError(f"describe tile_size must exceed twice the describe margin ({2 * margin:.1f} m), "
                          f"got {tile_size}")
     start = time.perf_counter()
-    local = description.exact if description.exact is not None else description.points.to(torch.float64).numpy()
+    if description.exact is None:
+        raise ValueError("describe_features needs the description's float64 dense points (made by dense_points; "
+                         "a description read back from a map cache already has its features)")
+    local = description.exact
     xy = local[:, :2]
     features = None
     jobs = []

@@ -118,7 +118,7 @@ class SubmapMap:
     submaps: list[Submap]
     describe_seconds: float = 0.0
     description: Any = None     # cvsd_ros.map_description.MapDescription when described once
-    settings: Optional[MapSettings] = None    # how it was laid out (a map cache entry re-lays it out)
+    settings: Optional[MapSettings] = None    # how it was laid out (a map cache entry stores it)
     min_points: int = 1         # the recipe's min_points when it was described
     # Described once: the XY edge where the last footprints close (submap_rows' `far`), kept so
     # that a map cache entry finds the same rows again.
@@ -478,7 +478,6 @@ def describe_submaps(prepared: SubmapMap, registrator: Registrator,
                 progress(done, len(prepared.submaps))
     if not described:
         raise ValueError(f"no submap of the map could be described ({failures[0] if failures else 'none'})")
-    prepared.min_points = registrator.config.min_points
     prepared.submaps = described
     prepared._materialized.clear()
     return prepared

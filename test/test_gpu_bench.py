@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 import gpu as gpu_bench  # noqa: E402  (bench/gpu.py)
@@ -63,3 +65,29 @@ def test_the_cvsd_backend_loads_without_importing_open3d():
     reply = json.loads(out.stdout.strip().splitlines()[-1])
     assert "needs a checkpoint" in reply["err"]       # the cvsd backend itself ran
     assert reply["open3d"] is False
+
+
+def test_the_relocalize_part_reads_a_prepared_town_instead_of_simulating(tmp_path, monkeypatch):
+    """A device image has no Open3D, which the simulator ray-casts with: the town made by
+    `--prepare-town` here is what the part reads there."""
+    import numpy as np
+
+    from cvsd_model.sim import scenarios
+
+    monkeypatch.setenv("CVSD_DATA", str(tmp_path))
+    rng = np.random.default_rng(0)
+    town = {"map_points": rng.normal(size=(50, 4)).astype(np.float32),
+            "query_points": rng.normal(size=(7, 4)).astype(np.float32), "query_sizes": np.array([3, 4]),
+            "query_poses": np.stack([np.eye(4)] * 2), "query_sensors": np.array(["vlp16", "hdl32e"])}
+    np.savez_compressed(gpu_bench.town_file(120.0, 1), **town)
+
+    def no_simulation(*args, **kwargs):
+        raise AssertionError("simulated although a prepared town was there")
+
+    monkeypatch.setattr(scenarios.TownScenario, "build", no_simulation)
+    read = gpu_bench.town_arrays(120.0, 1)
+    assert sorted(read) == sorted(town)
+    for name, value in town.items():
+        np.testing.assert_array_equal(read[name], value)
+    with pytest.raises(AssertionError, match="simulated"):
+        gpu_bench.town_arrays(80.0, 1)          # no file for this size: it would simulate

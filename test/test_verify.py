@@ -186,3 +186,23 @@ def test_calibration_recovers_known_logistic_weights_and_meets_the_precision_tar
     assert accepted > 0 and wrong <= 0.01 * accepted and shifted.bias_shift > 0
     with pytest.raises(ValueError, match="both right and wrong"):
         fit_weights(X[:10], np.ones(10, bool))
+
+
+def test_a_plane_icp_target_has_the_normals_a_gicp_target_has():
+    """FineTarget estimates normals only for point-to-plane ICP (GICP alone reads the target's
+    covariances): the same normals as estimating both, so the fine stage and verification see
+    the same target either way."""
+    import dataclasses
+
+    import small_gicp
+
+    room = box_room()
+    normals_only = FineTarget(room, CFG.fine)
+    assert CFG.fine.method == "PLANE_ICP"
+    both = small_gicp.PointCloud(normals_only.points)
+    small_gicp.estimate_normals_covariances(both, small_gicp.KdTree(both, num_threads=1),
+                                            num_neighbors=CFG.fine.num_neighbors, num_threads=1)
+    np.testing.assert_array_equal(normals_only.normals, np.asarray(both.normals())[:, :3])
+    gicp = FineTarget(room, dataclasses.replace(CFG.fine, method="GICP"))
+    np.testing.assert_array_equal(gicp.normals, normals_only.normals)
+    np.testing.assert_allclose(np.asarray(gicp.cloud.covs()), np.asarray(both.covs()))
