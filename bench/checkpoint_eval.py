@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
 """Held-out evaluation of CPU-trained Stage-2 checkpoints against the FPFH backend.
 
-Every method runs the same pose pipeline (cvsd_model.registration.Registrator with the paper's
-inference recipe, config/cvsd_reg.yaml: 2048 FPS superpoints, top-512 correspondences, 3-point
-RANSAC 20k / 1.5 m, LGR 50 / 0.6 m); only the descriptors differ: `fpfh` (Open3D FPFH) or
-`cvsd` with a checkpoint. "CVSD-Reg" is not what runs here: the checkpoints are small students
-trained from scratch on this CPU without Stage-1 distillation (the paper's control).
+Every method runs the same pose pipeline (cvsd_model.registration.Registrator); only the
+descriptors differ: `fpfh` (Open3D FPFH) or `cvsd` with a checkpoint. `--recipe product` (the
+default) is config/relocalization.yaml, register_node's recipe (consistency graph, small_gicp fine
+stage, pose verification); `--recipe paper` is config/cvsd_reg.yaml (2048 FPS superpoints,
+top-512, 3-point RANSAC 20k / 1.5 m, LGR 50 / 0.6 m). "CVSD-Reg" is not what runs here: the
+checkpoints are small students trained from scratch on this CPU without Stage-1 distillation
+(the paper's control).
 
 Pairs: the real pairs of ../shared/data/reference_pairs.json whose scans the checkpoints never
 saw (config/train/stage2_cpu.yaml trains on the KITTI 00 and Ouster pairs): AV2 (2 x VLP-32C),
@@ -13,9 +15,17 @@ small_gicp, Hesai QT -> P64, two Livox MID-100 pairs. Each pair is registered as
 under `--offsets` seeded random offsets of the query (yaw uniform over the full circle, up to
 10 m, as a relocalizer meets them), reported apart, so the heading recipe shows. Success at the paper's thresholds (cvsd_model.eval.metrics);
 the references of Hesai and Livox are approximate, so read their strict column with care.
+
+Relocalization (unless --no-relocalization): register_node's relocalizer with each method's
+descriptors on the real sequences of bench/relocalization.py's report split (livox_avia_handheld,
+and with --sequences the fetched HKU_MB and Riverside02), none of them in any checkpoint's
+training: positives, edges, negatives and scans from elsewhere, wrong accepted poses counted.
 Also timed: describe of the 124k-point KITTI scan 00/000000 by each checkpoint.
 
-    .venv/bin/python bench/checkpoint_eval.py --checkpoint paper=DIR --checkpoint relocalization=DIR
+The verdict (`ship`): a checkpoint ships only if it beats FPFH on both parts: no more wrong
+accepted poses, at least as many right results on each part, and more on one.
+
+    .venv/bin/python bench/checkpoint_eval.py --checkpoint control=DIR --sequences /work/data/fastlio_sc
 """
 from __future__ import annotations
 
@@ -38,7 +48,11 @@ from cvsd_model.eval.report import write_markdown_section  # noqa: E402
 DATA = REPO.parent / "shared" / "data"
 HELD_OUT = ("av2_7fab2350_sweep0_sweep1", "small_gicp_source_to_target", "pjlab_qt_to_p64",
             "mlcc_mid100_L2_12_13", "mlcc_mid100_L1_10_vs_L2_12")
-RESULTS = REPO / "bench" / "results" / "checkpoint_eval.json"
+#: --recipe -> where its rows go
+RESULTS = {"product": REPO / "bench" / "results" / "checkpoint_eval.json",
+           "paper": REPO / "bench" / "results" / "checkpoint_eval_paper.json"}
+#: --recipe -> the recipe file over config/cvsd_reg.yaml (None: the paper's recipe itself)
+RECIPES = {"product": REPO / "config" / "relocalization.yaml", "paper": None}
 
 
 def main(argv=None) -> int:
@@ -51,11 +65,19 @@ def main(argv=None) -> int:
     parser.add_argument("--describe-only", action="store_true",
                         help="only time describe of KITTI 00/000000 per method (print, no files)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--recipe", choices=tuple(RECIPES), default="product",
+                        help="the pose pipeline every method runs (default: the product recipe)")
+    parser.add_argument("--no-relocalization", action="store_true", help="pairs only")
+    parser.add_argument("--sequences", type=Path, help="folder holding the fetched keyframe sequences "
+                        "(bench/relocalization.py); without it only livox_avia_handheld is queried")
+    parser.add_argument("--real-per-label", type=int, default=25, help="relocalization queries per label and sequence")
+    parser.add_argument("--outside", type=int, default=5, help="scans from elsewhere per sequence")
     args = parser.parse_args(argv)
 
     import torch
 
     from cvsd_model.checkpoint import read_checkpoint_info
+    from cvsd_model.config import load_config
     from cvsd_model.data.augment import random_yaw_offset
     from cvsd_model.eval.metrics import registration_errors, success_rates
     from cvsd_model.io import load_reference_pairs, read_points
@@ -63,19 +85,21 @@ def main(argv=None) -> int:
     from cvsd_model.registration import Registrator
 
     if args.from_json:
-        document = json.loads(RESULTS.read_text())
+        document = json.loads(RESULTS[args.recipe].read_text())
     else:
         torch.set_num_threads(args.threads)
-        methods = {"fpfh": Registrator(backend="fpfh")}
+        recipe = RECIPES[args.recipe]
+        backends = {"fpfh": {"backend": "fpfh"}}
         info = {}
         for item in args.checkpoint:
             label, path = item.split("=", 1)
             ckpt = read_checkpoint_info(path)
-            methods[f"cvsd ({label})"] = Registrator(backend="cvsd", **{
-                "cvsd.checkpoint": path, "cvsd.voxel_size": ckpt.network.backbone.voxel_size,
-                "cvsd.precision": "float32"})
+            backends[f"cvsd ({label})"] = {"backend": "cvsd", "cvsd.checkpoint": path,
+                                           "cvsd.voxel_size": ckpt.network.backbone.voxel_size,
+                                           "cvsd.precision": "float32"}
             info[f"cvsd ({label})"] = {"path": path, "steps": ckpt.metadata["steps"], "notes": ckpt.metadata["notes"],
                                        "parameters": ckpt.num_parameters, "size_mib": ckpt.size_bytes / 2**20}
+        methods = {m: Registrator(load_config(recipe, **keys)) for m, keys in backends.items()}
         if args.describe_only:
             for method, seconds in describe_times(methods, read_points).items():
                 print(f"{method}: describe KITTI 00/000000 {seconds:.3f} s ({args.threads} threads)")
@@ -104,20 +128,86 @@ def main(argv=None) -> int:
                                  "method": method, "rte": rte, "rre": rre,
                                  "confidence": confidence, "seconds": time.perf_counter() - tic})
                     print(f"{name} o{k} {method}: {rte:.2f} m {rre:.2f} deg conf {confidence:.2f}", flush=True)
+        relocalization = [] if args.no_relocalization else relocalization_rows(
+            backends, args.sequences, args.real_per_label, args.outside)
         describe = describe_times(methods, read_points)
         facts = read_cpu_facts()
-        document = {"rows": rows, "describe_s": describe, "checkpoints": info, "offsets": args.offsets,
+        document = {"rows": rows, "relocalization": relocalization, "recipe": args.recipe,
+                    "describe_s": describe, "checkpoints": info, "offsets": args.offsets,
                     "seed": args.seed, "cpu": facts.model,
                     "flags": sorted(f for f in (facts.flags or ()) if f in ("avx512f", "avx512_bf16", "amx_bf16")),
                     "command": "python bench/checkpoint_eval.py " + " ".join(argv if argv is not None else sys.argv[1:])}
-        RESULTS.write_text(json.dumps(document, indent=1, default=float) + "\n")
+        RESULTS[args.recipe].write_text(json.dumps(document, indent=1, default=float) + "\n")
 
     body = render(document, success_rates)
     print(body)
     if not args.no_write:
-        write_markdown_section(REPO / "docs" / "benchmarks.md", "checkpoint-eval",
-                               "Stage-2 CPU checkpoints (held-out real pairs)", body)
+        key = "checkpoint-eval" + ("" if args.recipe == "product" else f"-{args.recipe}")
+        write_markdown_section(REPO / "docs" / "benchmarks.md", key,
+                               f"Stage-2 CPU checkpoints against FPFH ({args.recipe} recipe, held-out real data)", body)
     return 0
+
+
+def relocalization_rows(backends: dict[str, dict], sequences: Path | None, per_label: int,
+                        outside: int) -> list[dict]:
+    """register_node's relocalizer (bench/relocalization.py's, the product recipe) with each
+    method's descriptors, on the real sequences of the report split; rows labelled by method."""
+    sys.path.insert(0, str(REPO / "bench"))
+    from relocalization import node_relocalizer, real_rows
+    from tqdm import tqdm
+
+    out, usable = [], None
+    for method, keys in backends.items():   # fpfh first: its reference checks choose the queries of all
+        reloc = node_relocalizer(None, recipe_overrides=keys)
+        bar = tqdm(desc=f"relocalization ({method})", unit="query")
+
+        def progress(row):
+            bar.update(1)
+            bar.set_postfix_str(f"{row['set']} {row['label']} acc={row['accepted']} right={row.get('right', '-')}")
+
+        rows, skipped = real_rows(reloc, "report", sequences, per_label, outside, progress, usable)
+        bar.close()
+        if usable is None:
+            usable = {(r["set"], r["query"]) for r in rows if r["label"] != "outside"}
+        out += [{"method": method, "set": r["set"], "label": r["label"], "query": r["query"],
+                 "accepted": r["accepted"], "right": r.get("right", False), "confidence": r["confidence"],
+                 "seconds": r["seconds"], "rte": r.get("rte"), "rre": r.get("rre")} for r in rows]
+        out += [{"method": method, "skipped": s} for s in skipped]
+    return out
+
+
+def right_pair(row: dict) -> bool:
+    """A pair result within 1 m / 2 deg (the relocalizer's `right`, bench/relocalization.py)."""
+    return row["rte"] <= 1.0 and row["rre"] <= 2.0
+
+
+def tallies(document: dict) -> dict[str, dict[str, int]]:
+    """Per method: right pair results (1 m / 2 deg), wrong ones at confidence >= 0.9 (beyond
+    2 m / 5 deg), relocalization queries accepted right and accepted wrong (any accepted query
+    of a negative / outside scan is wrong)."""
+    out: dict[str, dict[str, int]] = {}
+    for r in document["rows"]:
+        t = out.setdefault(r["method"], dict.fromkeys(("pairs_right", "pairs_wrong", "reloc_right", "reloc_wrong"), 0))
+        t["pairs_right"] += right_pair(r)
+        t["pairs_wrong"] += r["confidence"] >= 0.9 and not (r["rte"] < 2 and r["rre"] < 5)
+    for r in document.get("relocalization", []):
+        if "skipped" in r:
+            continue
+        t = out.setdefault(r["method"], dict.fromkeys(("pairs_right", "pairs_wrong", "reloc_right", "reloc_wrong"), 0))
+        t["reloc_right"] += r["accepted"] and r["right"]
+        t["reloc_wrong"] += r["accepted"] and not r["right"]
+    return out
+
+
+def ships(document: dict, method: str, peer: str = "fpfh") -> bool:
+    """Whether `method` beats `peer` on this evaluation: no more wrong accepted poses in total, at
+    least as many right results on the pairs and on the relocalization queries, more on one."""
+    t = tallies(document)
+    mine, theirs = t[method], t[peer]
+    if mine["pairs_wrong"] + mine["reloc_wrong"] > theirs["pairs_wrong"] + theirs["reloc_wrong"]:
+        return False
+    ahead = [mine[k] - theirs[k] for k in ("pairs_right", "reloc_right")]
+    return min(ahead) >= 0 and max(ahead) > 0
 
 
 def describe_times(methods: dict, read_points) -> dict[str, float]:
@@ -139,6 +229,7 @@ def render(document: dict, success_rates) -> str:
     all_rows = document["rows"]
     methods = list(dict.fromkeys(r["method"] for r in all_rows))
     lines = [f"Command: `{document['command']}` ({document['offsets']} offsets per pair, seed {document['seed']}; "
+             f"recipe {document.get('recipe', 'paper')}; "
              f"CPU {document['cpu']}, flags {', '.join(document['flags']) or 'none'} of avx512f / avx512_bf16 / "
              "amx_bf16).", "",
              "| cases | method | pairs | SR 0.5 m / 1 deg | SR 1 m / 2 deg | SR 2 m / 5 deg | median RTE [m] "
@@ -164,6 +255,40 @@ def render(document: dict, success_rates) -> str:
             mine = [r for r in rows if r["pair"] == pair and r["method"] == method]
             cells.append(f"{sum(r['rte'] < 2 and r['rre'] < 5 for r in mine)} / {len(mine)}")
         lines.append(f"| {pair} | " + " | ".join(cells) + " |")
+    reloc = [r for r in document.get("relocalization", []) if "skipped" not in r]
+    if reloc:
+        lines += ["", "Relocalization (register_node's relocalizer, no prior, real report-split sequences; "
+                  "accepted right / queries; wrong = accepted beyond 1 m / 2 deg, or accepted at all for "
+                  "negative / outside scans):", "",
+                  "| sequence | method | positive | edge | negative + outside accepted | wrong accepted "
+                  "| median / max s |", "|---|---|---|---|---|---|---|"]
+        for name in dict.fromkeys(r["set"] for r in reloc):
+            for method in methods:
+                mine = [r for r in reloc if r["set"] == name and r["method"] == method]
+                if not mine:
+                    continue
+                cell = lambda label: (f"{sum(r['accepted'] and r['right'] for r in mine if r['label'] == label)} / "  # noqa: E731
+                                      f"{sum(r['label'] == label for r in mine)}")
+                away = [r for r in mine if r["label"] in ("negative", "outside")]
+                times = [r["seconds"] for r in mine]
+                lines.append(f"| {name} | {method} | {cell('positive')} | {cell('edge')} | "
+                             f"{sum(r['accepted'] for r in away)} / {len(away)} | "
+                             f"{sum(r['accepted'] and not r['right'] for r in mine)} | "
+                             f"{statistics.median(times):.2f} / {max(times):.2f} |")
+        skipped = sorted({f"{r['skipped']['sequence']}: {r['skipped']['why']}"
+                          for r in document["relocalization"] if "skipped" in r})
+        if skipped:
+            lines += ["", "Left out: " + "; ".join(skipped) + "."]
+    t = tallies(document)
+    lines += ["", "Verdict (a checkpoint ships only if it beats fpfh on both parts, `ships()`):", ""]
+    for method in methods:
+        if method == "fpfh":
+            continue
+        lines.append(f"- {method}: pairs right {t[method]['pairs_right']} (fpfh {t['fpfh']['pairs_right']}), "
+                     f"relocalization accepted right {t[method]['reloc_right']} (fpfh {t['fpfh']['reloc_right']}), "
+                     f"wrong {t[method]['pairs_wrong'] + t[method]['reloc_wrong']} "
+                     f"(fpfh {t['fpfh']['pairs_wrong'] + t['fpfh']['reloc_wrong']}): "
+                     f"**{'ships' if ships(document, method) else 'does not ship'}**")
     for method, info in document["checkpoints"].items():
         lines.append("")
         lines.append(f"{method}: {info['path']}, {info['steps']} steps, {info['parameters']:,} parameters, "

@@ -224,8 +224,11 @@ def _cached_town(seed: int, cache_dir: Path, mapped_fraction: float = 2 / 3):
     return town
 
 
-def real_rows(reloc, split: str, sequences: Path | None, max_queries: int, outside: int, progress) -> tuple[list, list]:
-    """(rows, skipped sequences with the reason)."""
+def real_rows(reloc, split: str, sequences: Path | None, max_queries: int, outside: int, progress,
+              usable: set | None = None) -> tuple[list, list]:
+    """(rows, skipped sequences with the reason). `usable`: the (sequence, query) pairs to run
+    without the reference check (those another relocalizer's run kept), so that relocalizers
+    whose fine stages differ answer the same queries."""
     from cvsd_model.datasets.keyframes import level_base, relocalization_cases
     from cvsd_model.eval.metrics import registration_errors
     from cvsd_model.fine import fine_align
@@ -253,12 +256,18 @@ def real_rows(reloc, split: str, sequences: Path | None, max_queries: int, outsi
         unusable = 0
         for case in chosen:
             points = seq.points(case.query)
-            source = reloc.registrator.fine_source(points).numpy().astype(np.float64)
-            moved = fine_align(source, reloc._target, case.T_map_sensor, cfg)
-            dt, dr = registration_errors(moved.transform, case.T_map_sensor)
-            if case.label != "negative" and (dt > REFERENCE_CHECK[0] or dr > REFERENCE_CHECK[1]):
-                unusable += 1
-                continue
+            if usable is not None:
+                if (name, case.query) not in usable:
+                    unusable += 1
+                    continue
+                dt = math.nan
+            else:
+                source = reloc.registrator.fine_source(points).numpy().astype(np.float64)
+                moved = fine_align(source, reloc._target, case.T_map_sensor, cfg)
+                dt, dr = registration_errors(moved.transform, case.T_map_sensor)
+                if case.label != "negative" and (dt > REFERENCE_CHECK[0] or dr > REFERENCE_CHECK[1]):
+                    unusable += 1
+                    continue
             T_base_sensor = level_base(case.T_map_sensor, rng)
             T_true = case.T_map_sensor if case.label != "negative" else None
             row = run_query(reloc, points, T_true, T_base_sensor)

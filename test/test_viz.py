@@ -312,3 +312,25 @@ def test_cli_warns_when_the_teacher_is_not_the_projectors(tmp_path, capsys, kitt
     captured = capsys.readouterr()
     assert rc == 0 and out.is_file()
     assert captured.err.count("cvsd-viz: warning: the projector was trained with teacher") == 1
+
+
+def test_training_curves_average_the_logged_terms_and_draw_a_png(tmp_path):
+    from cvsd_model.eval.plots import moving_average, training_curves_png
+
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = ["step,lr,seconds,total,pose"] + [f"{10 * i},0.001,1.0,{i},{'' if i == 2 else 2 * i}" for i in range(1, 6)]
+    (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+    # Trailing mean over 2 rows, by hand: total 1, 1.5, 2.5, 3.5, 4.5; pose skips its empty cell.
+    assert np.allclose(moving_average(np.array([1.0, 2, 3, 4, 5]), 2), [1, 1.5, 2.5, 3.5, 4.5])
+    assert np.allclose(moving_average(np.array([2.0, np.nan, 6, 8, 10]), 2), [2, 2, 6, 7, 9])
+    last = training_curves_png(run, tmp_path / "curves.png", window=2)
+    assert last == {"total": 4.5, "pose": 9.0}   # lr and seconds are bookkeeping, not plotted
+    assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cvsd_viz_curves_refuses_a_directory_without_metrics(tmp_path, capsys):
+    from cvsd_model.cli.viz import main
+
+    assert main(["curves", str(tmp_path), "--out", str(tmp_path / "c.png")]) == 2
+    assert "no metrics.csv" in capsys.readouterr().err

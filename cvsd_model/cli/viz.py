@@ -1,4 +1,7 @@
-"""`cvsd-viz pca`: the paper's PCA feature colouring of Stage-1 distillation as a PNG.
+"""`cvsd-viz pca`: the paper's PCA feature colouring of Stage-1 distillation as a PNG;
+`cvsd-viz curves`: a training run's loss curves as a PNG.
+
+    cvsd-viz curves runs/stage2 [--terms total,pose,rte] [--window 20] --out curves.png
 
     cvsd-viz pca --checkpoint runs/stage1/checkpoints/step_0100000 \\
                  --frame-dataset kitti_object --frame-arg root=data/kitti_object --index 0 \\
@@ -47,7 +50,20 @@ def build_parser() -> argparse.ArgumentParser:
     pca.add_argument("--device", default="auto", help="auto (cuda if available), cpu or cuda[:N]")
     pca.add_argument("--dpi", type=float, default=150.0, help="PNG resolution (default 150)")
     pca.add_argument("--out", required=True, metavar="FILE.png", help="PNG to write")
+    curves = sub.add_parser("curves", help="loss curves of a training run (its metrics.csv)")
+    curves.add_argument("run", help="run directory (cvsd-train --output)")
+    curves.add_argument("--terms", default="", help="comma-separated metrics.csv columns (default: every logged term)")
+    curves.add_argument("--window", type=int, default=20, help="moving average over this many logged rows (default 20)")
+    curves.add_argument("--out", required=True, metavar="FILE.png", help="PNG to write")
     return parser
+
+
+def _curves(args: argparse.Namespace) -> str:
+    from cvsd_model.eval.plots import training_curves_png
+
+    terms = [t.strip() for t in args.terms.split(",") if t.strip()] or None
+    last = training_curves_png(args.run, args.out, terms=terms, window=args.window)
+    return f"wrote {args.out}: " + ", ".join(f"{k} {v:.4g}" for k, v in last.items())
 
 
 def _pca(args: argparse.Namespace) -> str:
@@ -112,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     from cvsd_model.teacher.dinov2 import TeacherError
 
     try:
-        message = _pca(args)
+        message = _curves(args) if args.command == "curves" else _pca(args)
     except (ConfigError, TeacherError, ValueError, FileNotFoundError, IndexError) as exc:
         # CheckpointError and VizError are ValueErrors.
         text = " ".join(str(exc).split()) or type(exc).__name__

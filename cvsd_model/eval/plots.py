@@ -6,6 +6,9 @@ sensors, and registration overlays (top view, source in orange over target in bl
   benchmark one axis), one polygon per method label, SR@0.5m/1deg in percent. An axis a method
   was not run on is left open (the polygon breaks there) and the legend says on how many axes
   it was measured.
+- ``training_curves_png(run_dir, path)``: a training run's metrics.csv, one panel per logged
+  term (losses, pose errors, inlier ratio), raw values faint and their moving average over
+  `window` logged rows on top, against the step; what `cvsd-viz curves RUN` draws.
 - ``overlay_png(source, target, T, path, title)``: the target cloud in blue and the source
   carried into the target frame by T in orange, seen from above (x right, y up, metres), within
   `extent_m` of the target's origin; the title carries the errors.
@@ -20,7 +23,11 @@ import numpy as np
 
 from cvsd_model.eval.benchmark import THRESHOLD_NAMES, PairLoader, PairResult, pair_keys
 
-__all__ = ["radar_axes", "radar_plot", "overlay_png", "overlays_for_runs"]
+__all__ = ["radar_axes", "radar_plot", "read_metrics", "moving_average", "training_curves_png", "overlay_png",
+           "overlays_for_runs"]
+
+#: metrics.csv columns that are bookkeeping, not terms to plot
+_NOT_TERMS = ("step", "lr", "lr_head", "lr_trunk", "seconds", "data_seconds")
 
 _BENCH_TITLES = {"kitti": "KITTI", "nuscenes": "nuScenes", "helipr": "HeLiPR",
                  "reloc": "Reloc"}
@@ -93,6 +100,76 @@ def radar_plot(summaries: Sequence[dict[str, Any]], path: str | Path,
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return path
+
+
+def read_metrics(run_dir: str | Path) -> dict[str, np.ndarray]:
+    """{column: values} of a run directory's metrics.csv (cvsd_model.train.trainer); empty cells
+    (a term a step did not log) are NaN."""
+    import csv
+
+    path = Path(run_dir) / "metrics.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"no metrics.csv in {run_dir} (not a training run directory?)")
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows:
+        raise ValueError(f"{path} holds no logged step yet")
+    return {key: np.array([float(r[key]) if r.get(key) not in (None, "") else np.nan for r in rows])
+            for key in rows[0]}
+
+
+def moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over the last `window` rows at each position, NaN cells left out (fewer rows
+    at the start; NaN where a window holds no finite value)."""
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    finite = np.isfinite(values)
+    total = np.cumsum(np.where(finite, values, 0.0))
+    count = np.cumsum(finite)
+    shifted_total = np.concatenate([np.zeros(window), total[:-window]])[:len(values)]
+    shifted_count = np.concatenate([np.zeros(window, dtype=count.dtype), count[:-window]])[:len(values)]
+    n = count - shifted_count
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, (total - shifted_total) / n, np.nan)
+
+
+def training_curves_png(run_dir: str | Path, path: str | Path, terms: Sequence[str] | None = None,
+                        window: int = 20, title: str | None = None) -> dict[str, float]:
+    """Write the training curves of `run_dir` as a PNG; returns {term: last moving average}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = read_metrics(run_dir)
+    names = list(terms) if terms else [k for k in metrics if k not in _NOT_TERMS]
+    missing = [t for t in names if t not in metrics]
+    if missing:
+        raise ValueError(f"metrics.csv has no column {', '.join(missing)} (columns: {', '.join(metrics)})")
+    step = metrics["step"]
+    columns = min(3, len(names))
+    rows = math.ceil(len(names) / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 2.8 * rows), squeeze=False)
+    last = {}
+    for ax, name in zip(axes.flat, names):
+        smooth = moving_average(metrics[name], window)
+        ax.plot(step, metrics[name], color="tab:blue", alpha=0.25, linewidth=0.8)
+        ax.plot(step, smooth, color="tab:blue", linewidth=1.6)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("step", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        last[name] = float(smooth[-1])
+    for ax in list(axes.flat)[len(names):]:
+        ax.set_visible(False)
+    fig.suptitle(title or f"{Path(run_dir).name}: {int(step[-1])} steps (line: mean of the last {window} logged rows)",
+                 fontsize=11)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return last
 
 
 def _thin(points: np.ndarray, limit: int, seed: int) -> np.ndarray:
