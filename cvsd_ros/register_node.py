@@ -113,6 +113,10 @@ __all__ = ["RegisterNode", "RegisterNodeError", "NODE_PARAMETERS", "RECIPE_PARAM
            "QUERY_QOS_CHOICES", "EXTRINSIC_SOURCES", "ODOMETRY_SOURCES", "PLACE_SEARCH_CHOICES"]
 
 
+#: KEEP_LAST depth of a reliable query subscription (see _create_query_subscription)
+QUERY_DEPTH_RELIABLE = 20
+
+
 # ----------------------------------------------------------------------------- frames
 
 
@@ -436,7 +440,12 @@ class RegisterNode(LifecycleNode):
         if reliability == "best_effort":
             qos = qos_profile_sensor_data
         else:
-            qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+            # 2 s of a 10 Hz sensor: a reliable KEEP_LAST reader overwrites what the executor has not
+            # taken yet, and the executor stalls for a few scan periods at times (GIL, the worker
+            # threads). Depth 5 lost scans of a reliable 1.7 MB / 10 Hz publisher in 2 of 8 runs of
+            # test_dds' full-size test (10 and 17 of 20 arrived); depth 20 in 0 of 8. Queueing
+            # costs no latency: on_query drops stale clouds before converting them.
+            qos = QoSProfile(depth=QUERY_DEPTH_RELIABLE, reliability=ReliabilityPolicy.RELIABLE)
         return self.create_subscription(PointCloud2, "query_points", self.on_query, qos)
 
     def _match_query_publishers(self) -> None:
@@ -838,7 +847,10 @@ class _StopSignals:
     shut the context down first, and a second SIGINT from `ros2 launch` then killed the process:
     `process has died [exit code -2]`). A signal while the node is being built (a map being
     described) aborts the build; one while stopping, up to the process's exit, is only logged
-    (the handlers stay installed: launch's forwarded SIGINT often lands after `main` returns)."""
+    (the handlers stay installed: launch's forwarded SIGINT often lands after `main` returns).
+    `finish` then ignores both signals: at interpreter exit CPython resets Python-level handlers
+    to the default, which a late SIGINT kills the process with (exit code -2 under launch, seen
+    in 1 of ~10 suite runs), but it leaves an ignored signal ignored."""
 
     def __init__(self):
         self.requested: str | None = None
@@ -850,6 +862,14 @@ class _StopSignals:
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
+
+    def finish(self) -> None:
+        """The node is down: a stop signal from now on has nothing left to stop."""
+        import signal
+
+        self.stopping = True
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
 
     def _handle(self, signum, frame) -> None:
         import signal
@@ -908,6 +928,7 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         finally:
             rclpy.try_shutdown()
+            stop.finish()
     return 0
 
 

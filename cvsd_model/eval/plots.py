@@ -94,10 +94,16 @@ def radar_plot(summaries: Sequence[dict[str, Any]], path: str | Path,
     ax.set_yticklabels(["25", "50", "75", "100"], fontsize=7)
     ax.set_title(title, fontsize=11, pad=18)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.06), fontsize=8, frameon=False)
+    return _save(fig, path, dpi=130)
+
+
+def _save(fig, path: str | Path, dpi: float) -> Path:
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 
@@ -164,11 +170,7 @@ def training_curves_png(run_dir: str | Path, path: str | Path, terms: Sequence[s
         ax.set_visible(False)
     fig.suptitle(title or f"{Path(run_dir).name}: {int(step[-1])} steps (line: mean of the last {window} logged rows)",
                  fontsize=11)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path, dpi=120)
     return last
 
 
@@ -207,12 +209,7 @@ def overlay_png(source: np.ndarray, target: np.ndarray, T_target_source, path: s
     ax.set_ylabel("y [m]")
     ax.set_title(title, fontsize=9)
     ax.legend(loc="upper right", markerscale=12, fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=dpi)
 
 
 def _title(header: dict[str, Any], result: PairResult) -> str:
