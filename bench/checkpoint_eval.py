@@ -16,14 +16,16 @@ under `--offsets` seeded random offsets of the query (yaw uniform over the full 
 10 m, as a relocalizer meets them), reported apart, so the heading recipe shows. Success at the paper's thresholds (cvsd_model.eval.metrics);
 the references of Hesai and Livox are approximate, so read their strict column with care.
 
-Relocalization (unless --no-relocalization): register_node's relocalizer with each method's
+Relocalization (product recipe only, unless --no-relocalization): register_node's relocalizer, which runs the
+product recipe, with each method's
 descriptors on the real sequences of bench/relocalization.py's report split (livox_avia_handheld,
 and with --sequences the fetched HKU_MB and Riverside02), none of them in any checkpoint's
 training: positives, edges, negatives and scans from elsewhere, wrong accepted poses counted.
 Also timed: describe of the 124k-point KITTI scan 00/000000 by each checkpoint.
 
-The verdict (`ship`): a checkpoint ships only if it beats FPFH on both parts: no more wrong
-accepted poses, at least as many right results on each part, and more on one.
+The verdict (`ships`): a checkpoint ships only if it beats FPFH on both parts: no more wrong
+accepted poses, at least as many right results on each part, and more on one. A run without
+the relocalization part (--no-relocalization, --recipe paper) gives no ship verdict.
 
     .venv/bin/python bench/checkpoint_eval.py --checkpoint control=DIR --sequences /work/data/fastlio_sc
 """
@@ -128,7 +130,9 @@ def main(argv=None) -> int:
                                  "method": method, "rte": rte, "rre": rre,
                                  "confidence": confidence, "seconds": time.perf_counter() - tic})
                     print(f"{name} o{k} {method}: {rte:.2f} m {rre:.2f} deg conf {confidence:.2f}", flush=True)
-        relocalization = [] if args.no_relocalization else relocalization_rows(
+        # register_node's relocalizer runs the product recipe: under --recipe paper the part would
+        # measure another pipeline than the pairs do.
+        relocalization = [] if args.no_relocalization or args.recipe != "product" else relocalization_rows(
             backends, args.sequences, args.real_per_label, args.outside)
         describe = describe_times(methods, read_points)
         facts = read_cpu_facts()
@@ -177,8 +181,10 @@ def relocalization_rows(backends: dict[str, dict], sequences: Path | None, per_l
 
 
 def right_pair(row: dict) -> bool:
-    """A pair result within 1 m / 2 deg (the relocalizer's `right`, bench/relocalization.py)."""
-    return row["rte"] <= 1.0 and row["rre"] <= 2.0
+    """A pair result within 1 m / 2 deg, as the table's SR column counts it (strict)."""
+    from cvsd_model.eval.metrics import success_flags
+
+    return bool(success_flags(row["rte"], row["rre"], 1.0, 2.0))
 
 
 def tallies(document: dict) -> dict[str, dict[str, int]]:
@@ -201,7 +207,10 @@ def tallies(document: dict) -> dict[str, dict[str, int]]:
 
 def ships(document: dict, method: str, peer: str = "fpfh") -> bool:
     """Whether `method` beats `peer` on this evaluation: no more wrong accepted poses in total, at
-    least as many right results on the pairs and on the relocalization queries, more on one."""
+    least as many right results on the pairs and on the relocalization queries, more on one.
+    False where the relocalization part did not run: half an evaluation ships nothing."""
+    if not any("skipped" not in r for r in document.get("relocalization", [])):
+        return False
     t = tallies(document)
     mine, theirs = t[method], t[peer]
     if mine["pairs_wrong"] + mine["reloc_wrong"] > theirs["pairs_wrong"] + theirs["reloc_wrong"]:
@@ -275,20 +284,23 @@ def render(document: dict, success_rates) -> str:
                              f"{sum(r['accepted'] for r in away)} / {len(away)} | "
                              f"{sum(r['accepted'] and not r['right'] for r in mine)} | "
                              f"{statistics.median(times):.2f} / {max(times):.2f} |")
-        skipped = sorted({f"{r['skipped']['sequence']}: {r['skipped']['why']}"
-                          for r in document["relocalization"] if "skipped" in r})
+        # fpfh's reference checks chose every method's queries: its count is the one that says why
+        skipped = [f"{r['skipped']['sequence']}: {r['skipped']['why']}"
+                   for r in document["relocalization"] if "skipped" in r and r["method"] == "fpfh"]
         if skipped:
-            lines += ["", "Left out: " + "; ".join(skipped) + "."]
+            lines += ["", "Left out (by fpfh's reference checks, for every method): " + "; ".join(skipped) + "."]
     t = tallies(document)
     lines += ["", "Verdict (a checkpoint ships only if it beats fpfh on both parts, `ships()`):", ""]
     for method in methods:
         if method == "fpfh":
             continue
-        lines.append(f"- {method}: pairs right {t[method]['pairs_right']} (fpfh {t['fpfh']['pairs_right']}), "
-                     f"relocalization accepted right {t[method]['reloc_right']} (fpfh {t['fpfh']['reloc_right']}), "
-                     f"wrong {t[method]['pairs_wrong'] + t[method]['reloc_wrong']} "
-                     f"(fpfh {t['fpfh']['pairs_wrong'] + t['fpfh']['reloc_wrong']}): "
-                     f"**{'ships' if ships(document, method) else 'does not ship'}**")
+        mine, theirs = t[method], t["fpfh"]
+        relocalized = (f"relocalization accepted right {mine['reloc_right']} (fpfh {theirs['reloc_right']})"
+                       if reloc else "relocalization not evaluated")
+        verdict = "ships" if ships(document, method) else ("does not ship" if reloc else "no verdict (pairs only)")
+        lines.append(f"- {method}: pairs right {mine['pairs_right']} (fpfh {theirs['pairs_right']}), {relocalized}, "
+                     f"wrong {mine['pairs_wrong'] + mine['reloc_wrong']} "
+                     f"(fpfh {theirs['pairs_wrong'] + theirs['reloc_wrong']}): **{verdict}**")
     for method, info in document["checkpoints"].items():
         lines.append("")
         lines.append(f"{method}: {info['path']}, {info['steps']} steps, {info['parameters']:,} parameters, "

@@ -848,9 +848,11 @@ class _StopSignals:
     `process has died [exit code -2]`). A signal while the node is being built (a map being
     described) aborts the build; one while stopping, up to the process's exit, is only logged
     (the handlers stay installed: launch's forwarded SIGINT often lands after `main` returns).
-    `finish` then ignores both signals: at interpreter exit CPython resets Python-level handlers
-    to the default, which a late SIGINT kills the process with (exit code -2 under launch, seen
-    in 1 of ~10 suite runs), but it leaves an ignored signal ignored."""
+    At interpreter exit (`finish`, an atexit function, so every way out of `main` has it)
+    both signals are ignored: CPython then resets Python-level handlers to the default, which a
+    late SIGINT kills the process with (exit code -2 under launch, seen in 1 of ~10 suite runs),
+    but it leaves an ignored signal ignored. Not earlier: an ignored signal is inherited by child
+    processes, which a caller of `main` in its own process may start after it returns."""
 
     def __init__(self):
         self.requested: str | None = None
@@ -858,13 +860,15 @@ class _StopSignals:
         self.stopping = False
 
     def install(self) -> None:
+        import atexit
         import signal
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
+        atexit.register(self.finish)
 
     def finish(self) -> None:
-        """The node is down: a stop signal from now on has nothing left to stop."""
+        """The process is exiting: a stop signal from now on has nothing left to stop."""
         import signal
 
         self.stopping = True
@@ -928,7 +932,6 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         finally:
             rclpy.try_shutdown()
-            stop.finish()
     return 0
 
 

@@ -29,6 +29,7 @@ def _document(pairs, queries):
 def test_the_tallies_count_right_results_and_wrong_acceptances_as_bench_relocalization_does():
     doc = _document(
         [_pair(FPFH, 0.2, 0.5, 0.99), _pair(FPFH, 1.5, 1.0, 0.95),    # right; neither right nor wrong (1-2 m)
+         _pair(FPFH, 1.0, 0.5, 0.99),                                  # at 1 m exactly: not right (SR is strict)
          _pair(FPFH, 30.0, 90.0, 0.95), _pair(FPFH, 30.0, 90.0, 0.5)],  # wrong and confident; wrong, unsure
         [_query(FPFH, "positive", True, True), _query(FPFH, "positive", True, False),
          _query(FPFH, "outside", True, False), _query(FPFH, "negative", False, False),
@@ -48,6 +49,14 @@ def test_a_checkpoint_ships_only_when_it_beats_fpfh_on_both_parts():
     assert not checkpoint_eval.ships(_document(peer + same_pairs, peer_q + same_q), CVSD)      # a tie
     assert not checkpoint_eval.ships(_document(peer + more_pairs, peer_q + fewer_q), CVSD)     # worse at relocalizing
     assert not checkpoint_eval.ships(_document(peer + more_pairs, peer_q + wrong_q), CVSD)     # one more wrong pose
+    assert not checkpoint_eval.ships(_document(peer + more_pairs, []), CVSD)                  # relocalization not run
+
+
+def test_a_pairs_only_run_gives_no_verdict():
+    doc = _document([_pair(FPFH, 0.2, 0.5, 0.99), _pair(CVSD, 0.2, 0.5, 0.99)], [])
+    text = checkpoint_eval.render(doc, checkpoint_eval_success_rates())
+    assert "relocalization not evaluated" in text and "**no verdict (pairs only)**" in text
+    assert "| sequence |" not in text
 
 
 def test_the_report_has_the_relocalization_table_and_the_verdict():

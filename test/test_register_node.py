@@ -729,18 +729,19 @@ def test_declared_defaults_match_the_documented_table(context):
         node.destroy_node()
 
 
-def test_after_shutdown_a_late_stop_signal_is_ignored_not_fatal():
+def test_at_exit_a_late_stop_signal_is_ignored_not_fatal():
     """ros2 launch forwards SIGINT, and one can land while the interpreter exits, when CPython has
-    reset Python-level handlers to the default (the node died with -2 under launch). Once the node
-    is down, main's signal handling ignores both signals, which exit does not reset: a SIGINT sent
-    after it leaves the process alive to exit 0."""
-    code = ("import os, signal, sys\n"
+    reset Python-level handlers to the default (the node died with -2 under launch). main's
+    signal handling ignores both signals from its exit functions on (exit does not reset an
+    ignored signal), and not before: until then the handlers are the node's own."""
+    code = ("import atexit, os, signal\n"
             "from cvsd_ros.register_node import _StopSignals\n"
             "stop = _StopSignals(); stop.install(); stop.building = False\n"
-            "stop.finish()\n"
+            "print('before', signal.getsignal(signal.SIGINT) == stop._handle)\n"
+            "atexit._run_exitfuncs()\n"
             "os.kill(os.getpid(), signal.SIGINT); os.kill(os.getpid(), signal.SIGTERM)\n"
             "print('alive', signal.getsignal(signal.SIGINT) is signal.SIG_IGN)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                           cwd=Path(__file__).resolve().parents[1])
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "alive True"
+    assert done.stdout.split() == ["before", "True", "alive", "True"]

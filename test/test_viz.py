@@ -334,3 +334,11 @@ def test_cvsd_viz_curves_refuses_a_directory_without_metrics(tmp_path, capsys):
 
     assert main(["curves", str(tmp_path), "--out", str(tmp_path / "c.png")]) == 2
     assert "no metrics.csv" in capsys.readouterr().err
+
+
+def test_training_curves_refuse_a_run_that_logs_no_term(tmp_path):
+    from cvsd_model.eval.plots import training_curves_png
+
+    (tmp_path / "metrics.csv").write_text("step,lr,lr_backbone,seconds\n10,0.1,0.01,1.0\n")
+    with pytest.raises(ValueError, match="no term to plot"):
+        training_curves_png(tmp_path, tmp_path / "c.png")

@@ -26,8 +26,8 @@ from cvsd_model.eval.benchmark import THRESHOLD_NAMES, PairLoader, PairResult, p
 __all__ = ["radar_axes", "radar_plot", "read_metrics", "moving_average", "training_curves_png", "overlay_png",
            "overlays_for_runs"]
 
-#: metrics.csv columns that are bookkeeping, not terms to plot
-_NOT_TERMS = ("step", "lr", "lr_head", "lr_trunk", "seconds", "data_seconds")
+#: metrics.csv columns that are bookkeeping, not terms to plot (and every lr* column)
+_NOT_TERMS = ("step", "seconds", "data_seconds")
 
 _BENCH_TITLES = {"kitti": "KITTI", "nuscenes": "nuScenes", "helipr": "HeLiPR",
                  "reloc": "Reloc"}
@@ -120,6 +120,8 @@ def read_metrics(run_dir: str | Path) -> dict[str, np.ndarray]:
         rows = list(csv.DictReader(handle))
     if not rows:
         raise ValueError(f"{path} holds no logged step yet")
+    if "step" not in rows[0]:
+        raise ValueError(f"{path} has no step column (columns: {', '.join(rows[0])})")
     return {key: np.array([float(r[key]) if r.get(key) not in (None, "") else np.nan for r in rows])
             for key in rows[0]}
 
@@ -148,7 +150,9 @@ def training_curves_png(run_dir: str | Path, path: str | Path, terms: Sequence[s
     import matplotlib.pyplot as plt
 
     metrics = read_metrics(run_dir)
-    names = list(terms) if terms else [k for k in metrics if k not in _NOT_TERMS]
+    names = list(terms) if terms else [k for k in metrics if k not in _NOT_TERMS and not k.startswith("lr")]
+    if not names:
+        raise ValueError(f"metrics.csv of {run_dir} logs no term to plot (columns: {', '.join(metrics)})")
     missing = [t for t in names if t not in metrics]
     if missing:
         raise ValueError(f"metrics.csv has no column {', '.join(missing)} (columns: {', '.join(metrics)})")
