@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -180,11 +179,17 @@ def relocalization_rows(backends: dict[str, dict], sequences: Path | None, per_l
     return out
 
 
-def right_pair(row: dict) -> bool:
-    """A pair result within 1 m / 2 deg, as the table's SR column counts it (strict)."""
+def right_pair(row: dict, max_rte_m: float = 1.0, max_rre_deg: float = 2.0) -> bool:
+    """A pair result within 1 m / 2 deg (or the given limits), as the table's SR columns count it
+    (strict)."""
     from cvsd_model.eval.metrics import success_flags
 
-    return bool(success_flags(row["rte"], row["rre"], 1.0, 2.0))
+    return bool(success_flags(row["rte"], row["rre"], max_rte_m, max_rre_deg))
+
+
+def confident_wrong(row: dict) -> bool:
+    """A pair result beyond 2 m / 5 deg given with confidence >= 0.9."""
+    return row["confidence"] >= 0.9 and not right_pair(row, 2.0, 5.0)
 
 
 def tallies(document: dict) -> dict[str, dict[str, int]]:
@@ -195,7 +200,7 @@ def tallies(document: dict) -> dict[str, dict[str, int]]:
     for r in document["rows"]:
         t = out.setdefault(r["method"], dict.fromkeys(("pairs_right", "pairs_wrong", "reloc_right", "reloc_wrong"), 0))
         t["pairs_right"] += right_pair(r)
-        t["pairs_wrong"] += r["confidence"] >= 0.9 and not (r["rte"] < 2 and r["rre"] < 5)
+        t["pairs_wrong"] += confident_wrong(r)
     for r in document.get("relocalization", []):
         if "skipped" in r:
             continue
@@ -235,6 +240,8 @@ def describe_times(methods: dict, read_points) -> dict[str, float]:
 
 
 def render(document: dict, success_rates) -> str:
+    from cvsd_model.eval.metrics import finite_median
+
     all_rows = document["rows"]
     methods = list(dict.fromkeys(r["method"] for r in all_rows))
     lines = [f"Command: `{document['command']}` ({document['offsets']} offsets per pair, seed {document['seed']}; "
@@ -250,19 +257,17 @@ def render(document: dict, success_rates) -> str:
             continue
         errors = [(r["rte"], r["rre"]) for r in mine]
         rates = success_rates([e[0] for e in errors], [e[1] for e in errors])
-        finite = lambda v: statistics.median(v) if v else math.inf  # noqa: E731
-        wrong = sum(1 for r in mine if r["confidence"] >= 0.9 and not (r["rte"] < 2 and r["rre"] < 5))
+        wrong = sum(map(confident_wrong, mine))
         lines.append(f"| {kind} | {method} | {len(mine)} | " + " | ".join(f"{100 * x:.1f} %" for x in rates) +
-                     f" | {finite([e[0] for e in errors]):.2f} | {finite([e[1] for e in errors]):.2f} | {wrong} | "
+                     f" | {finite_median([e[0] for e in errors]):.2f} | {finite_median([e[1] for e in errors]):.2f} | {wrong} | "
                      f"{document['describe_s'][method]:.2f} |")
-    rows = all_rows
     lines += ["", "Per pair (successes at 2 m / 5 deg over all cases of the pair; wrong = beyond 2 m / 5 deg):", "",
               "| pair | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
-    for pair in dict.fromkeys(r["pair"] for r in rows):
+    for pair in dict.fromkeys(r["pair"] for r in all_rows):
         cells = []
         for method in methods:
-            mine = [r for r in rows if r["pair"] == pair and r["method"] == method]
-            cells.append(f"{sum(r['rte'] < 2 and r['rre'] < 5 for r in mine)} / {len(mine)}")
+            mine = [r for r in all_rows if r["pair"] == pair and r["method"] == method]
+            cells.append(f"{sum(right_pair(r, 2.0, 5.0) for r in mine)} / {len(mine)}")
         lines.append(f"| {pair} | " + " | ".join(cells) + " |")
     reloc = [r for r in document.get("relocalization", []) if "skipped" not in r]
     if reloc:

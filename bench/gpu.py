@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -180,45 +181,64 @@ def run_all(args) -> dict:
     started = time.perf_counter()
     parts: dict = {}
     train_rows, failures = [], {}
-    for stage, precision in ((s, p) for s in ("stage1", "stage2") for p in args.precisions):
-        spec = {"stage": stage, "precision": precision, "threads": args.threads, "steps": args.train_steps,
-                "warmup": 1, "frame": 0, "device": args.device}
-        row, why = run_json(["bench/train.py", "--worker", json.dumps(spec)], args.part_timeout)
-        print(f"train {stage} {precision}: " + (f"step {row['step_median_s']:.2f} s" if row else why), flush=True)
-        if row:
-            train_rows.append(row)
-        else:
-            failures[f"train {stage} {precision}"] = why
-    parts["train"] = train_rows
-    if args.data_wait:
-        with tempfile.TemporaryDirectory() as scratch:
-            rows = Path(scratch) / "data_wait.json"
-            # It prints its markdown, not JSON: its rows are read from --data-json.
-            _, why = run_json(["bench/train.py", "--data-wait", "--no-write", "--data-json", str(rows), "--device",
-                               args.device, "--threads", str(args.threads), "--data-steps", "6",
-                               "--data-steps-uncached", "2"], args.part_timeout)
-            doc = json.loads(rows.read_text()) if rows.is_file() else None
-        parts["data_wait"] = doc
-        if doc is None:
-            failures["data-wait"] = why
-        print("data-wait: " + ("done" if doc else failures["data-wait"]), flush=True)
-    for name in ("describe", "relocalize"):
-        doc, why = run_json([__file__, "--part", name, "--device", args.device, "--threads", str(args.threads),
-                             "--repeats", str(args.repeats), "--queries-per-kind", str(args.queries_per_kind),
-                             "--town-m", str(args.town_m)],
-                            args.part_timeout)
-        parts[name] = doc
-        if doc is None:
-            failures[name] = why
-        print(f"{name}: " + ("done" if doc else why), flush=True)
     device_name = args.device
     if args.device.startswith("cuda"):
         import torch
 
         device_name = torch.cuda.get_device_name() if torch.cuda.is_available() else "cuda (not available)"
     command = "python bench/gpu.py " + " ".join(args.argv)
-    return {"record": run_record(command, REPO), "device": device_name, "threads": args.threads,
-            "parts": parts, "failures": failures, "seconds": time.perf_counter() - started}
+    record = run_record(command, REPO)
+
+    def document() -> dict:
+        return {"record": record, "device": device_name, "threads": args.threads,
+                "parts": parts, "failures": failures, "seconds": time.perf_counter() - started}
+
+    def part_timeout() -> float:
+        # Each part gets its own limit, cut to what is left of the whole run's budget (a device
+        # command is killed at its limit, and then only what is already written comes back).
+        left = args.budget - (time.perf_counter() - started) if args.budget else math.inf
+        return max(1.0, min(args.part_timeout, left))
+
+    def done_part() -> None:
+        if args.out:   # what a killed device run still brings back
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / "gpu.json").write_text(json.dumps(document(), indent=1) + "\n")
+
+    for stage, precision in ((s, p) for s in ("stage1", "stage2") for p in args.precisions):
+        spec = {"stage": stage, "precision": precision, "threads": args.threads, "steps": args.train_steps,
+                "warmup": 1, "frame": 0, "device": args.device}
+        row, why = run_json(["bench/train.py", "--worker", json.dumps(spec)], part_timeout())
+        print(f"train {stage} {precision}: " + (f"step {row['step_median_s']:.2f} s" if row else why), flush=True)
+        if row:
+            train_rows.append(row)
+        else:
+            failures[f"train {stage} {precision}"] = why
+        parts["train"] = train_rows
+        done_part()
+    if args.data_wait:
+        with tempfile.TemporaryDirectory() as scratch:
+            rows = Path(scratch) / "data_wait.json"
+            # It prints its markdown, not JSON: its rows are read from --data-json.
+            _, why = run_json(["bench/train.py", "--data-wait", "--no-write", "--data-json", str(rows), "--device",
+                               args.device, "--threads", str(args.threads), "--data-steps", "6",
+                               "--data-steps-uncached", "2"], part_timeout())
+            doc = json.loads(rows.read_text()) if rows.is_file() else None
+        parts["data_wait"] = doc
+        if doc is None:
+            failures["data-wait"] = why
+        print("data-wait: " + ("done" if doc else failures["data-wait"]), flush=True)
+        done_part()
+    for name in ("describe", "relocalize"):
+        doc, why = run_json([__file__, "--part", name, "--device", args.device, "--threads", str(args.threads),
+                             "--repeats", str(args.repeats), "--queries-per-kind", str(args.queries_per_kind),
+                             "--town-m", str(args.town_m)],
+                            part_timeout())
+        parts[name] = doc
+        if doc is None:
+            failures[name] = why
+        print(f"{name}: " + ("done" if doc else why), flush=True)
+        done_part()
+    return document()
 
 
 def render(doc: dict) -> str:
@@ -276,6 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--queries-per-kind", type=int, default=2)
     parser.add_argument("--town-m", type=float, default=200.0, help="relocalize: the simulated town's size")
     parser.add_argument("--part-timeout", type=float, default=150.0, help="seconds per part")
+    parser.add_argument("--budget", type=float, default=0.0,
+                        help="seconds for the whole run (0: none); later parts get what is left")
     parser.add_argument("--no-data-wait", dest="data_wait", action="store_false")
     parser.add_argument("--out", type=Path, help="also copy the results JSON here (a device run's $OUT)")
     parser.add_argument("--no-write", action="store_true")

@@ -33,4 +33,4 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH="/tmp/site:$PWD" CVSD_DATA="$PWD/.gpu_data" PYTHONUNBUFFERED=1
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=77
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-python3 bench/gpu.py --device cuda --threads 16 --town-m 200 --part-timeout 170 --out "$OUT" --no-write 2>&1 | tee "$OUT/gpu.log"
+python3 bench/gpu.py --device cuda --threads 16 --town-m 200 --part-timeout 170 --budget 540 --out "$OUT" --no-write 2>&1 | tee "$OUT/gpu.log"

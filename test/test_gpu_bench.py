@@ -91,3 +91,31 @@ def test_the_relocalize_part_reads_a_prepared_town_instead_of_simulating(tmp_pat
         np.testing.assert_array_equal(read[name], value)
     with pytest.raises(AssertionError, match="simulated"):
         gpu_bench.town_arrays(80.0, 1)          # no file for this size: it would simulate
+
+
+def test_the_whole_run_keeps_to_its_budget_and_writes_what_it_has_after_each_part(tmp_path, monkeypatch):
+    """A device command is killed at its limit: later parts get only what is left of --budget, and
+    gpu.json in --out holds every part finished so far (here each child 'takes' 40 s)."""
+    import argparse
+
+    clock = {"now": 1000.0}
+    asked, written = [], []
+
+    def fake_run_json(argv, timeout):
+        asked.append(timeout)
+        clock["now"] += 40.0
+        written.append(json.loads((tmp_path / "gpu.json").read_text())["failures"] if asked[1:] else None)
+        return None, "stand-in child"
+
+    monkeypatch.setattr(gpu_bench, "run_json", fake_run_json)
+    monkeypatch.setattr(gpu_bench.time, "perf_counter", lambda: clock["now"])
+    args = argparse.Namespace(device="cpu", threads=1, train_steps=1, precisions=["float32"], repeats=1,
+                              queries_per_kind=1, town_m=50.0, part_timeout=50.0, budget=100.0, data_wait=True,
+                              out=tmp_path, argv=["--budget", "100"])
+    doc = gpu_bench.run_all(args)
+    # stage1, stage2, data-wait, describe, relocalize: 50 s each, cut to the 100 s budget's rest.
+    assert asked == [50.0, 50.0, 20.0, 1.0, 1.0]
+    assert list(written[1]) == ["train stage1 float32"]               # on disk before the second part ran
+    assert set(doc["failures"]) == {"train stage1 float32", "train stage2 float32", "data-wait", "describe",
+                                    "relocalize"}
+    assert json.loads((tmp_path / "gpu.json").read_text())["failures"] == doc["failures"]

@@ -135,3 +135,30 @@ def test_registration_against_a_submap_is_the_same_either_way(map_points):
         assert np.linalg.norm(result.transform[:3, 3] - expected[:3, 3]) < 0.1
         cos = (np.trace(result.transform[:3, :3].T @ expected[:3, :3]) - 1) / 2
         assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.5
+
+
+def test_footprint_rows_and_counts_are_those_of_a_mask_per_footprint():
+    """submap_rows / submap_counts (one sort over footprint cells) against the rule they state,
+    written as one mask per footprint: half-open [x0, x1) x [y0, y1), closed at the far edge for
+    footprints reaching the largest x1 / y1. Points lie exactly on inner edges, on the last edge,
+    between it and `far`, and beyond `far`; the footprints overlap."""
+    from cvsd_ros.prior_map import submap_counts
+
+    bounds = [(0.0, 0.0, 12.0, 10.0), (8.0, 0.0, 20.0, 10.0), (0.0, 6.0, 12.0, 16.0), (8.0, 6.0, 20.0, 16.0)]
+    grid = np.arange(-2.0, 24.0, 0.5)   # steps of 0.5 m: every edge and the far edge are on it
+    xy = np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2)
+    far = np.array([21.0, 16.5])
+
+    def mask(x0, y0, x1, y1):
+        def axis(v, lo, hi, last, far_edge):
+            return (v >= lo) & ((v < hi) | ((hi == last) & (v <= far_edge)))
+        return axis(xy[:, 0], x0, x1, 20.0, far[0]) & axis(xy[:, 1], y0, y1, 16.0, far[1])
+
+    expected = [np.flatnonzero(mask(*b)) for b in bounds]
+    rows = submap_rows(xy, bounds, far)
+    assert all(np.array_equal(np.sort(r), e) for r, e in zip(rows, expected))
+    assert submap_counts(xy, bounds, far) == [len(e) for e in expected]
+    # By hand for the first footprint: x in 0..11.5 (24 values), y in 0..9.5 (20 values).
+    assert len(expected[0]) == 24 * 20
+    # The last one reaches both far edges: x in 8..21 (27 values), y in 6..16.5 (22 values).
+    assert len(expected[3]) == 27 * 22

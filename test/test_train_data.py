@@ -21,7 +21,7 @@ from cvsd_model.train.config import load_train_config
 from cvsd_model.train.stage1 import Stage1Task
 from cvsd_model.train.stage2 import PairSample, Stage2Task
 from cvsd_model.train.teacher_cache import fill_teacher_cache
-from cvsd_model.train.trainer import MicroBatches, Trainer
+from cvsd_model.train.trainer import Trainer, micro_batch_seed, micro_batch_torch_seed
 
 REPO = Path(__file__).resolve().parents[1]
 STAGE1 = REPO / "config" / "train" / "stage1.yaml"
@@ -68,13 +68,17 @@ def test_stage1_workers_and_the_cache_give_the_batches_and_losses_of_the_loop(fr
     assert workers_task.teacher.forwards == loop_task.teacher.forwards
     assert all(r["data_seconds"] <= r["seconds"] for r in workers)
 
-    # A batch from the loader's workers is make_batch's, tensor for tensor.
+    # A batch from the loader's workers is make_batch's, tensor for tensor: micro-batch g is
+    # make_batch of the epoch permutation's samples with the generator of (seed, g).
     config = tiny_config(steps=2, **{"data.num_workers": 2})
     trainer = Trainer(config, workers_task, tmp_path / "unused", progress=False)
     for loaded in trainer._loader(0, 2):
         batch = workers_task.finish_batch(loaded.batch)
-        reference = MicroBatches(workers_task, config.seed, config.batch_size)[loaded.index].batch
-        reference = workers_task.finish_batch(reference)
+        g = loaded.index
+        samples = [int(np.random.default_rng([config.seed, k // len(frames), 7]).permutation(len(frames))[k % len(frames)])
+                   for k in range(g * config.batch_size, (g + 1) * config.batch_size)]
+        torch.manual_seed(micro_batch_torch_seed(config.seed, g))
+        reference = workers_task.make_batch(samples, np.random.default_rng(micro_batch_seed(config.seed, g)))
         assert torch.equal(batch.points, reference.points) and torch.equal(batch.cloud, reference.cloud)
         for f, r in zip(batch.frames, reference.frames):
             for name in ("visible", "teacher", "anchors", "voxel"):

@@ -26,8 +26,6 @@ from cvsd_model.eval.benchmark import THRESHOLD_NAMES, PairLoader, PairResult, p
 __all__ = ["radar_axes", "radar_plot", "read_metrics", "moving_average", "training_curves_png", "overlay_png",
            "overlays_for_runs"]
 
-#: metrics.csv columns that are bookkeeping, not terms to plot (and every lr* column)
-_NOT_TERMS = ("step", "seconds", "data_seconds")
 
 _BENCH_TITLES = {"kitti": "KITTI", "nuscenes": "nuScenes", "helipr": "HeLiPR",
                  "reloc": "Reloc"}
@@ -113,7 +111,9 @@ def read_metrics(run_dir: str | Path) -> dict[str, np.ndarray]:
     (a term a step did not log) are NaN."""
     import csv
 
-    path = Path(run_dir) / "metrics.csv"
+    from cvsd_model.train.trainer import METRICS_FILE
+
+    path = Path(run_dir) / METRICS_FILE
     if not path.is_file():
         raise FileNotFoundError(f"no metrics.csv in {run_dir} (not a training run directory?)")
     with open(path, newline="") as handle:
@@ -149,8 +149,10 @@ def training_curves_png(run_dir: str | Path, path: str | Path, terms: Sequence[s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from cvsd_model.train.trainer import is_bookkeeping
+
     metrics = read_metrics(run_dir)
-    names = list(terms) if terms else [k for k in metrics if k not in _NOT_TERMS and not k.startswith("lr")]
+    names = list(terms) if terms else [k for k in metrics if not is_bookkeeping(k)]
     if not names:
         raise ValueError(f"metrics.csv of {run_dir} logs no term to plot (columns: {', '.join(metrics)})")
     missing = [t for t in names if t not in metrics]

@@ -65,6 +65,11 @@ CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.csv"
 
 
+def is_bookkeeping(column: str) -> bool:
+    """A metrics.csv column that is not a loss term: the step, learning rates, timings."""
+    return column == "step" or column.startswith("lr") or column.endswith("seconds")
+
+
 class StageTask(Protocol):
     """What a stage provides to the trainer."""
 
@@ -465,7 +470,7 @@ class _MetricsWriter:
             step = int(row["step"])
             for key, value in row.items():
                 if key not in ("step",):
-                    tag = key if key.endswith("seconds") or key.startswith("lr") else f"loss/{key}"
+                    tag = key if is_bookkeeping(key) else f"loss/{key}"
                     self.tensorboard.add_scalar(tag, value, step)
             self.tensorboard.flush()
 
